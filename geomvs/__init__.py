@@ -1,0 +1,78 @@
+"""geomvs: differentiable multi-view-stereo geometry on PyTorch + Kornia.
+
+Conventions, declared once for the whole package:
+
+* Cameras follow OpenCV: x right, y down, z forward. Intrinsics ``K`` are in pixels, extrinsics are
+  world-to-camera 4x4 matrices (``cam_from_world``). Relative transforms are spelled ``dst_from_src``.
+* Depth is the camera-frame z (not the ray length), in the cameras' units (mm for DTU).
+* Pixel centres are integer coordinates: pixel ``(u, v)`` (column, row) is the ray ``K^-1 [u, v, 1]``, as
+  the MVSNet family assumes; bilinear sampling uses ``grid_sample(..., align_corners=True)``.
+* Tensors are batched and channels-first: images `(B, 3, H, W)`, features `(B, C, H, W)`, hypotheses
+  `(B, D, H, W)`, volumes `(B, C, D, H, W)`; multi-view stacks `(B, V, ...)` with view 0 the reference.
+"""
+
+from geomvs.cameras import (
+    MultiViewCameras,
+    camera_centers,
+    crop_intrinsics,
+    depth_to_points,
+    pixel_transform,
+    project,
+    projection_matrix,
+    relative_transform,
+    scale_intrinsics,
+    unproject,
+)
+from geomvs.cost import (
+    CostVolume,
+    aggregate_views,
+    correlation_volume,
+    groupwise_correlation,
+    max_correlation_weights,
+    pairwise_correlation,
+    variance_cost,
+)
+from geomvs.hypotheses import (
+    cascade_hypotheses,
+    inverse_depth_hypotheses,
+    resize_hypotheses,
+    uniform_hypotheses,
+    upsample_depth,
+)
+from geomvs.regression import entropy, max_probability, mvsnet_confidence, soft_argmin, winner_take_all
+from geomvs.warping import Warped, sampling_grid, warp_features
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "MultiViewCameras",
+    "camera_centers",
+    "crop_intrinsics",
+    "depth_to_points",
+    "pixel_transform",
+    "project",
+    "projection_matrix",
+    "relative_transform",
+    "scale_intrinsics",
+    "unproject",
+    "CostVolume",
+    "aggregate_views",
+    "correlation_volume",
+    "groupwise_correlation",
+    "max_correlation_weights",
+    "pairwise_correlation",
+    "variance_cost",
+    "cascade_hypotheses",
+    "inverse_depth_hypotheses",
+    "resize_hypotheses",
+    "uniform_hypotheses",
+    "upsample_depth",
+    "entropy",
+    "max_probability",
+    "mvsnet_confidence",
+    "soft_argmin",
+    "winner_take_all",
+    "Warped",
+    "sampling_grid",
+    "warp_features",
+]

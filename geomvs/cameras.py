@@ -1,0 +1,362 @@
+"""Batched multi-view pinhole cameras on Kornia primitives.
+
+Conventions (declared once for the package, see ``geomvs/__init__.py``): OpenCV camera frame (x right,
+y down, z forward), intrinsics ``K`` in pixels, world-to-camera extrinsics ``cam_from_world``, depth is the
+camera-frame z. Pixel centres sit at integer coordinates: pixel ``(u, v)`` (column, row) is the ray
+through ``K^-1 [u, v, 1]``.
+
+Resizing an image changes ``K`` in one of two ways, and which one is right depends on how the image was
+resized:
+
+* ``"corner"`` (the MVSNet-family convention and the default): ``fx, cx *= sx`` and ``fy, cy *= sy``. It is
+  exact for strided subsampling that keeps pixel 0 (``img[::4, ::4]``, stride-2 convolutions with
+  "same" padding, as feature pyramids do), so the official stage intrinsics (1/4, 1/2, 1) use it.
+* ``"center"``: ``cx' = (cx + 0.5) sx - 0.5``; exact for area/bilinear resizes with
+  ``align_corners=False`` (``F.interpolate``, ``skimage.transform.resize``), which align pixel edges.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from kornia.geometry.camera import PinholeCamera
+from kornia.geometry.camera.perspective import project_points, unproject_points
+from kornia.geometry.conversions import convert_points_to_homogeneous
+from kornia.geometry.linalg import transform_points
+
+from geomvs._checks import check_finite, check_shapes
+
+__all__ = [
+    "MultiViewCameras",
+    "scale_intrinsics",
+    "crop_intrinsics",
+    "projection_matrix",
+    "pixel_transform",
+    "relative_transform",
+    "camera_centers",
+    "project",
+    "unproject",
+    "depth_to_points",
+]
+
+ResizeConvention = Literal["corner", "center"]
+
+
+def scale_intrinsics(
+    intrinsics: torch.Tensor, scale_x: float, scale_y: float | None = None, *, convention: ResizeConvention = "corner"
+) -> torch.Tensor:
+    """Intrinsics of an image resized by ``(scale_x, scale_y)``.
+
+    Args:
+        intrinsics: shape `(..., 3, 3)`: pixel intrinsics.
+        scale_x: new width / old width.
+        scale_y: new height / old height (defaults to ``scale_x``).
+        convention: ``"corner"`` (MVSNet family, strided subsampling) or ``"center"`` (area/bilinear resize
+            with ``align_corners=False``); see the module docstring.
+
+    Returns:
+        shape `(..., 3, 3)`: the resized image's intrinsics.
+
+    >>> scale_intrinsics(torch.eye(3), 0.25).diagonal().tolist()
+    [0.25, 0.25, 1.0]
+    """
+    check_shapes({"intrinsics": (intrinsics, "... 3 3")})
+    scale_y = scale_x if scale_y is None else scale_y
+    if convention not in ("corner", "center"):
+        raise ValueError(f"convention: expected 'corner' or 'center', got {convention!r}")
+    scaled = intrinsics.clone()
+    scaled[..., 0, :] = intrinsics[..., 0, :] * scale_x
+    scaled[..., 1, :] = intrinsics[..., 1, :] * scale_y
+    if convention == "center":
+        scaled[..., 0, 2] = scaled[..., 0, 2] + 0.5 * scale_x - 0.5
+        scaled[..., 1, 2] = scaled[..., 1, 2] + 0.5 * scale_y - 0.5
+    return scaled
+
+
+def crop_intrinsics(intrinsics: torch.Tensor, top: float, left: float) -> torch.Tensor:
+    """Intrinsics of the crop whose pixel ``(0, 0)`` is pixel ``(left, top)`` of the original.
+
+    Args:
+        intrinsics: shape `(..., 3, 3)`.
+        top: first kept row.
+        left: first kept column.
+
+    Returns:
+        shape `(..., 3, 3)`.
+    """
+    check_shapes({"intrinsics": (intrinsics, "... 3 3")})
+    cropped = intrinsics.clone()
+    cropped[..., 0, 2] = intrinsics[..., 0, 2] - left
+    cropped[..., 1, 2] = intrinsics[..., 1, 2] - top
+    return cropped
+
+
+def projection_matrix(intrinsics: torch.Tensor, extrinsics: torch.Tensor) -> torch.Tensor:
+    """The 4x4 projection ``[K R | K t; 0 0 0 1]`` mapping world points to ``(u z, v z, z, 1)``.
+
+    Args:
+        intrinsics: shape `(..., 3, 3)`.
+        extrinsics: shape `(..., 4, 4)`: world-to-camera.
+
+    Returns:
+        shape `(..., 4, 4)`.
+    """
+    proj = extrinsics.clone()
+    proj[..., :3, :4] = intrinsics @ extrinsics[..., :3, :4]
+    return proj
+
+
+def pixel_transform(
+    ref_intrinsics: torch.Tensor,
+    ref_extrinsics: torch.Tensor,
+    src_intrinsics: torch.Tensor,
+    src_extrinsics: torch.Tensor,
+) -> torch.Tensor:
+    """The 4x4 map from reference ``(u d, v d, d, 1)`` to source ``(u' z, v' z, z, 1)``.
+
+    It is ``P_src @ P_ref^-1`` with ``P`` from :func:`projection_matrix`, the form the MVSNet family warps
+    with. Differentiable in all four inputs.
+
+    Args:
+        ref_intrinsics: shape `(B, 3, 3)`.
+        ref_extrinsics: shape `(B, 4, 4)`.
+        src_intrinsics: shape `(B, 3, 3)`.
+        src_extrinsics: shape `(B, 4, 4)`.
+
+    Returns:
+        shape `(B, 4, 4)`: ``src_pix_from_ref_pix``.
+    """
+    check_shapes(
+        {
+            "ref_intrinsics": (ref_intrinsics, "... 3 3"),
+            "ref_extrinsics": (ref_extrinsics, "... 4 4"),
+            "src_intrinsics": (src_intrinsics, "... 3 3"),
+            "src_extrinsics": (src_extrinsics, "... 4 4"),
+        }
+    )
+    ref_proj = projection_matrix(ref_intrinsics, ref_extrinsics)
+    src_proj = projection_matrix(src_intrinsics, src_extrinsics)
+    return src_proj @ torch.linalg.inv(ref_proj)
+
+
+def relative_transform(dst_from_world: torch.Tensor, src_from_world: torch.Tensor) -> torch.Tensor:
+    """The rigid transform ``dst_from_src = dst_from_world @ src_from_world^-1``.
+
+    Args:
+        dst_from_world: shape `(..., 4, 4)`.
+        src_from_world: shape `(..., 4, 4)`.
+
+    Returns:
+        shape `(..., 4, 4)`.
+    """
+    check_shapes({"dst_from_world": (dst_from_world, "... 4 4"), "src_from_world": (src_from_world, "... 4 4")})
+    return dst_from_world @ torch.linalg.inv(src_from_world)
+
+
+def camera_centers(extrinsics: torch.Tensor) -> torch.Tensor:
+    """World positions of the camera centres, ``-R^T t``.
+
+    Args:
+        extrinsics: shape `(..., 4, 4)`: world-to-camera.
+
+    Returns:
+        shape `(..., 3)`.
+    """
+    check_shapes({"extrinsics": (extrinsics, "... 4 4")})
+    rotation = extrinsics[..., :3, :3]
+    translation = extrinsics[..., :3, 3:]
+    return -(rotation.transpose(-1, -2) @ translation)[..., 0]
+
+
+def project(points: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Project world points into a camera.
+
+    Args:
+        points: shape `(B, N, 3)`: world points.
+        intrinsics: shape `(B, 3, 3)`.
+        extrinsics: shape `(B, 4, 4)`: world-to-camera.
+
+    Returns:
+        ``(pixels, depth)``: shapes `(B, N, 2)` (u, v) and `(B, N)` (camera z). Points at z = 0 give
+        non-finite pixels; callers mask them by depth.
+
+    >>> uv, z = project(torch.tensor([[[0.0, 0.0, 2.0]]]), torch.eye(3)[None], torch.eye(4)[None])
+    >>> uv.tolist(), z.tolist()
+    ([[[0.0, 0.0]]], [[2.0]])
+    """
+    check_shapes(
+        {"points": (points, "B N 3"), "intrinsics": (intrinsics, "B 3 3"), "extrinsics": (extrinsics, "B 4 4")}
+    )
+    cam_points = transform_points(extrinsics, points)
+    depth = cam_points[..., 2]
+    # kornia's project_points divides by z itself; its (B, 1, 3, 3) broadcasting covers all N points.
+    pixels = project_points(cam_points, intrinsics[:, None])
+    return pixels, depth
+
+
+def unproject(
+    pixels: torch.Tensor, depth: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor
+) -> torch.Tensor:
+    """Lift pixels with z-depth to world points (the inverse of :func:`project`).
+
+    Args:
+        pixels: shape `(B, N, 2)`: (u, v).
+        depth: shape `(B, N)`: camera z.
+        intrinsics: shape `(B, 3, 3)`.
+        extrinsics: shape `(B, 4, 4)`: world-to-camera.
+
+    Returns:
+        shape `(B, N, 3)`: world points.
+    """
+    check_shapes(
+        {
+            "pixels": (pixels, "B N 2"),
+            "depth": (depth, "B N"),
+            "intrinsics": (intrinsics, "B 3 3"),
+            "extrinsics": (extrinsics, "B 4 4"),
+        }
+    )
+    cam_points = unproject_points(pixels, depth[..., None], intrinsics[:, None], normalize=False)
+    return transform_points(torch.linalg.inv(extrinsics), cam_points)
+
+
+def depth_to_points(depth: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor) -> torch.Tensor:
+    """World points of every pixel of a depth map.
+
+    Args:
+        depth: shape `(B, H, W)`: camera z per pixel.
+        intrinsics: shape `(B, 3, 3)`.
+        extrinsics: shape `(B, 4, 4)`: world-to-camera.
+
+    Returns:
+        shape `(B, H, W, 3)`.
+    """
+    dims = check_shapes({"depth": (depth, "B H W")})
+    height, width = dims["H"], dims["W"]
+    pixels = _pixel_grid(height, width, depth).reshape(1, -1, 2).expand(dims["B"], -1, -1)
+    points = unproject(pixels, depth.reshape(dims["B"], -1), intrinsics, extrinsics)
+    return points.reshape(dims["B"], height, width, 3)
+
+
+def _pixel_grid(height: int, width: int, like: torch.Tensor) -> torch.Tensor:
+    """Integer pixel centres ``(H, W, 2)`` as (u, v), in ``like``'s dtype and device."""
+    v, u = torch.meshgrid(
+        torch.arange(height, dtype=like.dtype, device=like.device),
+        torch.arange(width, dtype=like.dtype, device=like.device),
+        indexing="ij",
+    )
+    return torch.stack((u, v), dim=-1)
+
+
+@dataclass(frozen=True)
+class MultiViewCameras:
+    """Cameras of V views per batch element; view 0 is the reference.
+
+    Attributes:
+        intrinsics: shape `(B, V, 3, 3)`: pixel intrinsics.
+        extrinsics: shape `(B, V, 4, 4)`: world-to-camera.
+        height: image height the intrinsics refer to.
+        width: image width the intrinsics refer to.
+    """
+
+    intrinsics: torch.Tensor
+    extrinsics: torch.Tensor
+    height: int
+    width: int
+
+    def __post_init__(self) -> None:
+        check_shapes({"intrinsics": (self.intrinsics, "B V 3 3"), "extrinsics": (self.extrinsics, "B V 4 4")})
+        check_finite("intrinsics", self.intrinsics)
+        check_finite("extrinsics", self.extrinsics)
+        if int(self.height) < 1 or int(self.width) < 1:
+            raise ValueError(f"height, width: expected positive sizes, got {self.height}x{self.width}")
+
+    @classmethod
+    def from_proj_matrices(cls, proj_matrices: torch.Tensor, height: int, width: int) -> "MultiViewCameras":
+        """From the official TransMVSNet layout.
+
+        Args:
+            proj_matrices: shape `(B, V, 2, 4, 4)`: ``[:, :, 0]`` world-to-camera, ``[:, :, 1, :3, :3]`` K.
+            height: image height of that K.
+            width: image width of that K.
+        """
+        check_shapes({"proj_matrices": (proj_matrices, "B V 2 4 4")})
+        return cls(proj_matrices[:, :, 1, :3, :3], proj_matrices[:, :, 0], height, width)
+
+    def proj_matrices(self) -> torch.Tensor:
+        """The official layout `(B, V, 2, 4, 4)`: extrinsics, then K in the top-left of zeros."""
+        batch, views = self.intrinsics.shape[:2]
+        out = self.extrinsics.new_zeros(batch, views, 2, 4, 4)
+        out[:, :, 0] = self.extrinsics
+        out[:, :, 1, :3, :3] = self.intrinsics
+        return out
+
+    @property
+    def batch_size(self) -> int:
+        return self.intrinsics.shape[0]
+
+    @property
+    def num_views(self) -> int:
+        return self.intrinsics.shape[1]
+
+    def scaled(self, scale: float, *, convention: ResizeConvention = "corner") -> "MultiViewCameras":
+        """Cameras of the images resized by ``scale`` (sizes rounded to the nearest pixel).
+
+        The official stage cameras are ``scaled(1/4)``, ``scaled(1/2)``, ``scaled(1)`` with ``"corner"``.
+        """
+        height, width = round(self.height * scale), round(self.width * scale)
+        return self.resized(height, width, convention=convention)
+
+    def resized(self, height: int, width: int, *, convention: ResizeConvention = "corner") -> "MultiViewCameras":
+        """Cameras of the images resized to ``height x width`` (per-axis scales ``new / old``)."""
+        intrinsics = scale_intrinsics(
+            self.intrinsics, width / self.width, height / self.height, convention=convention
+        )
+        return MultiViewCameras(intrinsics, self.extrinsics, height, width)
+
+    def cropped(self, top: int, left: int, height: int, width: int) -> "MultiViewCameras":
+        """Cameras of the crop ``[top:top + height, left:left + width]``."""
+        return MultiViewCameras(crop_intrinsics(self.intrinsics, top, left), self.extrinsics, height, width)
+
+    def select(self, views: list[int]) -> "MultiViewCameras":
+        """The cameras of the given views, in that order (the first becomes the reference)."""
+        return MultiViewCameras(self.intrinsics[:, views], self.extrinsics[:, views], self.height, self.width)
+
+    def projection_matrices(self) -> torch.Tensor:
+        """shape `(B, V, 4, 4)`: world to ``(u z, v z, z, 1)`` per view."""
+        return projection_matrix(self.intrinsics, self.extrinsics)
+
+    def pixel_transforms(self) -> torch.Tensor:
+        """shape `(B, V, 4, 4)`: ``src_pix_from_ref_pix`` for every view (identity for view 0)."""
+        views = self.num_views
+        ref_k = self.intrinsics[:, :1].expand(-1, views, -1, -1)
+        ref_e = self.extrinsics[:, :1].expand(-1, views, -1, -1)
+        return pixel_transform(ref_k, ref_e, self.intrinsics, self.extrinsics)
+
+    def src_from_ref(self) -> torch.Tensor:
+        """shape `(B, V, 4, 4)`: rigid transforms from the reference camera frame to each view's."""
+        return relative_transform(self.extrinsics, self.extrinsics[:, :1].expand_as(self.extrinsics))
+
+    def centers(self) -> torch.Tensor:
+        """shape `(B, V, 3)`: camera centres in world coordinates."""
+        return camera_centers(self.extrinsics)
+
+    def pinhole(self, view: int) -> PinholeCamera:
+        """Kornia's ``PinholeCamera`` (batch B) for one view."""
+        batch = self.batch_size
+        intrinsics = torch.eye(4, dtype=self.intrinsics.dtype, device=self.intrinsics.device).repeat(batch, 1, 1)
+        intrinsics[:, :3, :3] = self.intrinsics[:, view]
+        size = torch.full((batch,), 1, dtype=self.intrinsics.dtype, device=self.intrinsics.device)
+        return PinholeCamera(intrinsics, self.extrinsics[:, view].clone(), size * self.height, size * self.width)
+
+    def to(self, *args, **kwargs) -> "MultiViewCameras":
+        """Move/cast both tensors (same arguments as ``Tensor.to``)."""
+        return MultiViewCameras(self.intrinsics.to(*args, **kwargs), self.extrinsics.to(*args, **kwargs), self.height, self.width)
+
+
+def homogeneous_pixels(height: int, width: int, like: torch.Tensor) -> torch.Tensor:
+    """Integer pixel centres as homogeneous ``(3, H * W)`` rows (u, v, 1), row-major, for warping."""
+    grid = _pixel_grid(height, width, like).reshape(-1, 2)
+    return convert_points_to_homogeneous(grid).T.contiguous()

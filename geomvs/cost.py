@@ -1,0 +1,209 @@
+"""Matching costs between the reference view and warped source views, and their aggregation over views.
+
+Similarities are "higher is better" (correlations); the variance cost is "lower is better".
+"""
+
+from __future__ import annotations
+
+from typing import Callable, NamedTuple
+
+import torch
+
+from geomvs._checks import check_shapes
+from geomvs.warping import warp_features
+
+__all__ = [
+    "pairwise_correlation",
+    "groupwise_correlation",
+    "variance_cost",
+    "max_correlation_weights",
+    "aggregate_views",
+    "CostVolume",
+    "correlation_volume",
+]
+
+ViewWeights = torch.Tensor | str | Callable[[torch.Tensor], torch.Tensor] | None
+
+
+def pairwise_correlation(ref_features: torch.Tensor, warped: torch.Tensor) -> torch.Tensor:
+    """Mean over channels of reference x warped source features (TransMVSNet's similarity).
+
+    Args:
+        ref_features: shape `(B, C, H, W)`.
+        warped: shape `(B, C, D, H, W)`: one source view warped at D hypotheses.
+
+    Returns:
+        shape `(B, D, H, W)`.
+    """
+    check_shapes({"ref_features": (ref_features, "B C H W"), "warped": (warped, "B C D H W")})
+    return (warped * ref_features[:, :, None]).mean(1)
+
+
+def groupwise_correlation(ref_features: torch.Tensor, warped: torch.Tensor, groups: int) -> torch.Tensor:
+    """Group-wise correlation: channels split into G groups, mean product within each group.
+
+    Args:
+        ref_features: shape `(B, C, H, W)`.
+        warped: shape `(B, C, D, H, W)`.
+        groups: G, dividing C.
+
+    Returns:
+        shape `(B, G, D, H, W)`.
+    """
+    dims = check_shapes({"ref_features": (ref_features, "B C H W"), "warped": (warped, "B C D H W")})
+    channels = dims["C"]
+    if groups < 1 or channels % groups:
+        raise ValueError(f"groups: expected a divisor of the channel count {channels}, got {groups}")
+    batch, _, depth, height, width = warped.shape
+    product = warped * ref_features[:, :, None]
+    return product.view(batch, groups, channels // groups, depth, height, width).mean(2)
+
+
+def variance_cost(ref_features: torch.Tensor, warped: torch.Tensor) -> torch.Tensor:
+    """MVSNet's variance cost over the reference and all warped source views.
+
+    Args:
+        ref_features: shape `(B, C, H, W)`: the reference, the same at every depth.
+        warped: shape `(B, S, C, D, H, W)`: S warped source views.
+
+    Returns:
+        shape `(B, C, D, H, W)`: ``mean(x^2) - mean(x)^2`` over the S + 1 views.
+    """
+    check_shapes({"ref_features": (ref_features, "B C H W"), "warped": (warped, "B S C D H W")})
+    views = warped.shape[1] + 1
+    ref = ref_features[:, :, None]
+    total = warped.sum(1) + ref
+    total_sq = warped.pow(2).sum(1) + ref.pow(2)
+    return total_sq / views - (total / views).pow(2)
+
+
+def max_correlation_weights(similarities: torch.Tensor) -> torch.Tensor:
+    """The paper's per-pixel view weights: each view's maximum correlation over depth, clamped at 0.
+
+    The clamp keeps an anti-correlated view from flipping the sign of the weighted average.
+
+    Args:
+        similarities: shape `(B, S, D, H, W)`.
+
+    Returns:
+        shape `(B, S, H, W)`.
+    """
+    check_shapes({"similarities": (similarities, "B S D H W")})
+    return similarities.amax(dim=2).clamp_min(0)
+
+
+def aggregate_views(similarities: torch.Tensor, weights: torch.Tensor | None = None, *, eps: float = 1e-5) -> torch.Tensor:
+    """Weighted average over source views, ``sum(w * s) / (eps + sum(w))`` (plain mean without weights).
+
+    Args:
+        similarities: shape `(B, S, D, H, W)`.
+        weights: shape `(B, S, H, W)`: per-pixel view weights, or None for a plain mean.
+        eps: added to the weight sum, as the official code does.
+
+    Returns:
+        shape `(B, D, H, W)`.
+    """
+    dims = check_shapes({"similarities": (similarities, "B S D H W")})
+    if weights is None:
+        return similarities.mean(1)
+    check_shapes({"weights": (weights, "B S H W")}, {k: dims[k] for k in ("B", "S", "H", "W")})
+    return (similarities * weights[:, :, None]).sum(1) / (eps + weights.sum(1)[:, None])
+
+
+class CostVolume(NamedTuple):
+    """Result of :func:`correlation_volume`.
+
+    Attributes:
+        volume: shape `(B, D, H, W)`: view-aggregated similarity.
+        view_weights: shape `(B, S, H, W)`: the per-view weights used.
+    """
+
+    volume: torch.Tensor
+    view_weights: torch.Tensor
+
+
+def correlation_volume(
+    ref_features: torch.Tensor,
+    src_features: torch.Tensor,
+    hypotheses: torch.Tensor,
+    src_pix_from_ref_pix: torch.Tensor,
+    *,
+    view_weights: ViewWeights = None,
+    depth_chunk: int | None = None,
+    eps: float = 1e-5,
+) -> CostVolume:
+    """The view-aggregated pairwise-correlation volume, built view by view and chunk by chunk.
+
+    Never holds a full warped volume: per source view it warps ``depth_chunk`` hypotheses at a time and
+    keeps only their channel-mean correlation, so the peak memory is about one chunk of
+    `(B, C, depth_chunk, H, W)` plus the `(B, D, H, W)` similarities. The result equals warping every view,
+    correlating (:func:`pairwise_correlation`) and aggregating (:func:`aggregate_views`).
+
+    Args:
+        ref_features: shape `(B, C, H, W)`.
+        src_features: shape `(B, S, C, Hs, Ws)`.
+        hypotheses: shape `(B, D, H, W)`.
+        src_pix_from_ref_pix: shape `(B, S, 4, 4)`: per source view (see :func:`geomvs.cameras.pixel_transform`).
+        view_weights: how views are weighted: None (plain mean), a tensor `(B, S, H, W)` (e.g. from a
+            learned network at an earlier stage), ``"max"`` (:func:`max_correlation_weights`, the paper), or a
+            callable mapping one view's similarity `(B, D, H, W)` to its weight `(B, H, W)` (the official
+            per-pixel network).
+        depth_chunk: hypotheses warped at a time (default: all).
+        eps: added to the weight sum.
+
+    Returns:
+        :class:`CostVolume` with volume `(B, D, H, W)` and view_weights `(B, S, H, W)`.
+    """
+    dims = check_shapes(
+        {
+            "ref_features": (ref_features, "B C H W"),
+            "src_features": (src_features, "B S C Hs Ws"),
+            "hypotheses": (hypotheses, "B D H W"),
+            "src_pix_from_ref_pix": (src_pix_from_ref_pix, "B S 4 4"),
+        }
+    )
+    batch, views, height, width = dims["B"], dims["S"], dims["H"], dims["W"]
+    if isinstance(view_weights, torch.Tensor):
+        check_shapes({"view_weights": (view_weights, "B S H W")}, {k: dims[k] for k in ("B", "S", "H", "W")})
+    elif isinstance(view_weights, str) and view_weights != "max":
+        raise ValueError(f"view_weights: expected None, a tensor, 'max' or a callable, got {view_weights!r}")
+    if depth_chunk is not None and depth_chunk < 1:
+        raise ValueError(f"depth_chunk: expected a positive chunk size or None, got {depth_chunk}")
+
+    weighted_sum = 0
+    weight_sum = eps
+    weights = []
+    for view in range(views):
+        similarity = _view_similarity(
+            ref_features, src_features[:, view], hypotheses, src_pix_from_ref_pix[:, view], depth_chunk
+        )
+        if view_weights is None:
+            weight = torch.ones_like(similarity[:, 0])
+        elif isinstance(view_weights, torch.Tensor):
+            weight = view_weights[:, view]
+        elif view_weights == "max":
+            weight = similarity.amax(dim=1).clamp_min(0)
+        else:
+            weight = view_weights(similarity)
+        weights.append(weight)
+        weighted_sum = weighted_sum + similarity * weight[:, None]
+        weight_sum = weight_sum + weight[:, None]
+    volume = weighted_sum / weight_sum if view_weights is not None else weighted_sum / views
+    return CostVolume(volume, torch.stack(weights, dim=1))
+
+
+def _view_similarity(
+    ref_features: torch.Tensor,
+    src_features: torch.Tensor,
+    hypotheses: torch.Tensor,
+    src_pix_from_ref_pix: torch.Tensor,
+    depth_chunk: int | None,
+) -> torch.Tensor:
+    """Pairwise correlation `(B, D, H, W)` of one source view, warped chunk by chunk."""
+    num_depths = hypotheses.shape[1]
+    chunk = num_depths if depth_chunk is None else min(depth_chunk, num_depths)
+    pieces = []
+    for start in range(0, num_depths, chunk):
+        warped = warp_features(src_features, hypotheses[:, start:start + chunk], src_pix_from_ref_pix).features
+        pieces.append((warped * ref_features[:, :, None]).mean(1))
+    return pieces[0] if len(pieces) == 1 else torch.cat(pieces, dim=1)

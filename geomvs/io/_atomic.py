@@ -1,0 +1,53 @@
+"""Atomic file writes: a reader never sees a half-written file.
+
+The content goes to a temporary file in the destination's folder (same file system, so the
+final ``os.replace`` is a single atomic rename), is flushed to disk, and only then replaces the
+destination. If anything fails on the way the temporary file is removed and the destination is
+left as it was.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import secrets
+
+__all__ = ["atomic_write_bytes"]
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically.
+
+    Args:
+        path: destination file; its folder must exist.
+        data: the complete file content.
+
+    Raises:
+        FileNotFoundError: if the destination's folder does not exist.
+    """
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise FileNotFoundError(errno.ENOENT, "folder to write into does not exist", path)
+    base = os.path.basename(path)
+    while True:
+        tmp = os.path.join(folder, f".{base}.{secrets.token_hex(6)}.tmp")
+        try:
+            # Creating with 0o666 lets the process umask decide the final permissions, as a
+            # plain open() would; tempfile.mkstemp would leave the file readable by us only.
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)
+            break
+        except FileExistsError:
+            continue
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
