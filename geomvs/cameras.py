@@ -22,7 +22,6 @@ from typing import Literal
 
 import torch
 from kornia.geometry.camera import PinholeCamera
-from kornia.geometry.camera.perspective import project_points, unproject_points
 from kornia.geometry.conversions import convert_points_to_homogeneous
 from kornia.geometry.linalg import transform_points
 
@@ -103,9 +102,18 @@ def projection_matrix(intrinsics: torch.Tensor, extrinsics: torch.Tensor) -> tor
     Returns:
         shape `(..., 4, 4)`.
     """
+    check_shapes({"intrinsics": (intrinsics, "... 3 3"), "extrinsics": (extrinsics, "... 4 4")})
+    _check_same_batch({"intrinsics": intrinsics.shape[:-2], "extrinsics": extrinsics.shape[:-2]})
     proj = extrinsics.clone()
     proj[..., :3, :4] = intrinsics @ extrinsics[..., :3, :4]
     return proj
+
+
+def _check_same_batch(batch_shapes: dict[str, torch.Size]) -> None:
+    """Leading (batch) dimensions must agree exactly: broadcasting cameras is a silent mistake here."""
+    if len(set(batch_shapes.values())) > 1:
+        found = ", ".join(f"{name} {tuple(shape)}" for name, shape in batch_shapes.items())
+        raise ValueError(f"leading (batch) dimensions must match, got {found}")
 
 
 def pixel_transform(
@@ -134,6 +142,14 @@ def pixel_transform(
             "ref_extrinsics": (ref_extrinsics, "... 4 4"),
             "src_intrinsics": (src_intrinsics, "... 3 3"),
             "src_extrinsics": (src_extrinsics, "... 4 4"),
+        }
+    )
+    _check_same_batch(
+        {
+            "ref_intrinsics": ref_intrinsics.shape[:-2],
+            "ref_extrinsics": ref_extrinsics.shape[:-2],
+            "src_intrinsics": src_intrinsics.shape[:-2],
+            "src_extrinsics": src_extrinsics.shape[:-2],
         }
     )
     ref_proj = projection_matrix(ref_intrinsics, ref_extrinsics)
@@ -180,7 +196,7 @@ def project(points: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Te
 
     Returns:
         ``(pixels, depth)``: shapes `(B, N, 2)` (u, v) and `(B, N)` (camera z). Points at z = 0 give
-        non-finite pixels; callers mask them by depth.
+        non-finite pixels and points behind the camera (z < 0) mirrored ones; callers mask them by depth.
 
     >>> uv, z = project(torch.tensor([[[0.0, 0.0, 2.0]]]), torch.eye(3)[None], torch.eye(4)[None])
     >>> uv.tolist(), z.tolist()
@@ -191,8 +207,10 @@ def project(points: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Te
     )
     cam_points = transform_points(extrinsics, points)
     depth = cam_points[..., 2]
-    # kornia's project_points divides by z itself; its (B, 1, 3, 3) broadcasting covers all N points.
-    pixels = project_points(cam_points, intrinsics[:, None])
+    # The full K (kornia's project_points ignores the skew K[0, 1], which pixel_transform honours) and a plain
+    # divide (kornia's skips it for |z| <= 1e-8, returning a finite but meaningless pixel).
+    homogeneous = cam_points @ intrinsics.transpose(-1, -2)
+    pixels = homogeneous[..., :2] / homogeneous[..., 2:]
     return pixels, depth
 
 
@@ -218,8 +236,9 @@ def unproject(
             "extrinsics": (extrinsics, "B 4 4"),
         }
     )
-    cam_points = unproject_points(pixels, depth[..., None], intrinsics[:, None], normalize=False)
-    return transform_points(torch.linalg.inv(extrinsics), cam_points)
+    # K^-1 in full: kornia's unproject_points ignores the skew, so it would not invert project().
+    rays = convert_points_to_homogeneous(pixels) @ torch.linalg.inv(intrinsics).transpose(-1, -2)
+    return transform_points(torch.linalg.inv(extrinsics), rays * depth[..., None])
 
 
 def depth_to_points(depth: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor) -> torch.Tensor:
@@ -304,10 +323,13 @@ class MultiViewCameras:
     def scaled(self, scale: float, *, convention: ResizeConvention = "corner") -> "MultiViewCameras":
         """Cameras of the images resized by ``scale`` (sizes rounded to the nearest pixel).
 
-        The official stage cameras are ``scaled(1/4)``, ``scaled(1/2)``, ``scaled(1)`` with ``"corner"``.
+        ``K`` is scaled by ``scale`` itself, not by the rounded size ratio, as the official code does (and as
+        ``img[::k, ::k]`` or ``F.interpolate(scale_factor=...)`` need) when a size is not divisible. The
+        official stage cameras are ``scaled(1/4)``, ``scaled(1/2)``, ``scaled(1)`` with ``"corner"``.
         """
         height, width = round(self.height * scale), round(self.width * scale)
-        return self.resized(height, width, convention=convention)
+        intrinsics = scale_intrinsics(self.intrinsics, scale, convention=convention)
+        return MultiViewCameras(intrinsics, self.extrinsics, height, width)
 
     def resized(self, height: int, width: int, *, convention: ResizeConvention = "corner") -> "MultiViewCameras":
         """Cameras of the images resized to ``height x width`` (per-axis scales ``new / old``)."""
@@ -358,5 +380,10 @@ class MultiViewCameras:
 
 def homogeneous_pixels(height: int, width: int, like: torch.Tensor) -> torch.Tensor:
     """Integer pixel centres as homogeneous ``(3, H * W)`` rows (u, v, 1), row-major, for warping."""
-    grid = _pixel_grid(height, width, like).reshape(-1, 2)
-    return convert_points_to_homogeneous(grid).T.contiguous()
+    v, u = torch.meshgrid(
+        torch.arange(height, dtype=like.dtype, device=like.device),
+        torch.arange(width, dtype=like.dtype, device=like.device),
+        indexing="ij",
+    )
+    # Stacked as rows: interleaving on the last dimension and transposing is several times slower.
+    return torch.stack((u.reshape(-1), v.reshape(-1), torch.ones_like(u).reshape(-1)))

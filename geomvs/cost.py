@@ -10,7 +10,7 @@ from typing import Callable, NamedTuple
 import torch
 
 from geomvs._checks import check_shapes
-from geomvs.warping import warp_features
+from geomvs.warping import MIN_SOURCE_DEPTH, _warp_chunks
 
 __all__ = [
     "pairwise_correlation",
@@ -185,6 +185,7 @@ def correlation_volume(
             weight = similarity.amax(dim=1).clamp_min(0)
         else:
             weight = view_weights(similarity)
+            check_shapes({"view_weights(similarity)": (weight, "B H W")}, {"B": batch, "H": height, "W": width})
         weights.append(weight)
         weighted_sum = weighted_sum + similarity * weight[:, None]
         weight_sum = weight_sum + weight[:, None]
@@ -200,10 +201,22 @@ def _view_similarity(
     depth_chunk: int | None,
 ) -> torch.Tensor:
     """Pairwise correlation `(B, D, H, W)` of one source view, warped chunk by chunk."""
-    num_depths = hypotheses.shape[1]
-    chunk = num_depths if depth_chunk is None else min(depth_chunk, num_depths)
-    pieces = []
-    for start in range(0, num_depths, chunk):
-        warped = warp_features(src_features, hypotheses[:, start:start + chunk], src_pix_from_ref_pix).features
-        pieces.append((warped * ref_features[:, :, None]).mean(1))
-    return pieces[0] if len(pieces) == 1 else torch.cat(pieces, dim=1)
+    batch, num_depths, height, width = hypotheses.shape
+    chunks = _warp_chunks(
+        src_features, hypotheses, src_pix_from_ref_pix, depth_chunk, MIN_SOURCE_DEPTH, with_valid=False
+    )
+    if depth_chunk is None or depth_chunk >= num_depths:
+        return _correlate(ref_features, next(chunks)[2])
+    dtype = torch.promote_types(ref_features.dtype, src_features.dtype)
+    similarity = ref_features.new_empty(batch, num_depths, height, width, dtype=dtype)
+    for start, stop, warped, _ in chunks:
+        similarity[:, start:stop] = _correlate(ref_features, warped)
+    return similarity
+
+
+def _correlate(ref_features: torch.Tensor, warped: torch.Tensor) -> torch.Tensor:
+    """:func:`pairwise_correlation` without the checks; in place on ``warped`` when no gradient needs it."""
+    needs_grad = torch.is_grad_enabled() and (warped.requires_grad or ref_features.requires_grad)
+    if needs_grad or warped.dtype != ref_features.dtype:
+        return (warped * ref_features[:, :, None]).mean(1)
+    return warped.mul_(ref_features[:, :, None]).mean(1)

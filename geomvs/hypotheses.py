@@ -8,6 +8,8 @@ slightly more than ``interval``), *without* clamping to the scene's depth range;
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 
@@ -112,12 +114,13 @@ def cascade_hypotheses(
         raise ValueError(f"num_depths: expected at least 2 hypotheses, got {num_depths}")
     check_finite("depth", depth)
     if isinstance(interval, (int, float)):
-        if not interval > 0:
-            raise ValueError(f"interval: expected a positive value, got {interval}")
+        if not (math.isfinite(interval) and interval > 0):
+            raise ValueError(f"interval: expected a positive finite value, got {interval}")
         # A Python float keeps the official arithmetic (half-width in double precision) bit for bit.
         half: torch.Tensor | float = num_depths / 2 * interval
     else:
         step = _as_batch(interval, depth, "interval")
+        check_finite("interval", step)
         if bool((step <= 0).any()):
             raise ValueError(f"interval: expected positive values, got {step.tolist()}")
         half = (num_depths / 2 * step)[:, None, None]

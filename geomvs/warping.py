@@ -10,7 +10,7 @@ Everything is differentiable in the features, the depths and the transform (henc
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Iterator, NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -20,6 +20,9 @@ from geomvs.cameras import homogeneous_pixels
 
 __all__ = ["Warped", "sampling_grid", "warp_features"]
 
+# Source depths below this (behind or at the camera) read zero: the default of ``min_depth``.
+MIN_SOURCE_DEPTH = 1e-6
+
 
 class Warped(NamedTuple):
     """Result of :func:`warp_features`.
@@ -27,7 +30,7 @@ class Warped(NamedTuple):
     Attributes:
         features: shape `(B, C, D, H, W)`: source features on the reference grid.
         valid: shape `(B, D, H, W)`: in front of the source camera and inside its image
-            (pixel centres within ``[0, W - 1] x [0, H - 1]``).
+            (pixel centres within ``[0, W - 1] x [0, H - 1]``, up to a few ulps of rounding).
     """
 
     features: torch.Tensor
@@ -40,7 +43,7 @@ def sampling_grid(
     src_height: int,
     src_width: int,
     *,
-    min_depth: float = 1e-6,
+    min_depth: float = MIN_SOURCE_DEPTH,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Normalised ``grid_sample`` coordinates of every (hypothesis, reference pixel) in the source image.
 
@@ -55,25 +58,55 @@ def sampling_grid(
         ``(grid, valid)``: shapes `(B, D * H, W, 2)` (x, y in ``[-1, 1]`` for ``align_corners=True``; far
         outside for points behind the camera) and `(B, D, H, W)` bool.
     """
+    check_shapes({"depths": (depths, "B D H W"), "src_pix_from_ref_pix": (src_pix_from_ref_pix, "B 4 4")})
+    rays, translation = _rays(src_pix_from_ref_pix, depths.shape[2], depths.shape[3])
+    grid, valid = _grid(depths, rays, translation, src_height, src_width, min_depth, with_valid=True)
+    return grid, valid
+
+
+def _rays(transform: torch.Tensor, height: int, width: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rotated pixel rays `(B, 3, H * W)` and translation `(B, 3, 1)` of ``src_pix_from_ref_pix``."""
+    rotation = transform[:, :3, :3]
+    return rotation @ homogeneous_pixels(height, width, rotation), transform[:, :3, 3:4]
+
+
+def _grid(
+    depths: torch.Tensor,
+    rays: torch.Tensor,
+    translation: torch.Tensor,
+    src_height: int,
+    src_width: int,
+    min_depth: float,
+    *,
+    with_valid: bool,
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """:func:`sampling_grid` from precomputed rays; ``valid`` is None unless asked for."""
     batch, num_depths, height, width = depths.shape
-    rotation = src_pix_from_ref_pix[:, :3, :3]
-    translation = src_pix_from_ref_pix[:, :3, 3:4]
-    # Same order of operations as the MVSNet family: rotate the pixel rays once, scale by depth, translate,
-    # divide by z, normalise; written as few full passes over the (B, D, H*W) points as possible.
-    rays = rotation @ homogeneous_pixels(height, width, rotation)
+    # Same order of operations as the MVSNet family (rotate the pixel rays once, scale by depth, translate,
+    # divide by z, normalise), so the grid matches it bit for bit. Each coordinate is finished in its own
+    # contiguous buffer and written once into the interleaved grid: stacking on the last dimension is many
+    # times slower on CPU.
     flat_depths = depths.reshape(batch, num_depths, height * width)
-    x, y, z = (
-        torch.addcmul(translation[:, axis, :, None], rays[:, axis, None], flat_depths) for axis in range(3)
-    )
+    z = torch.addcmul(translation[:, 2, :, None], rays[:, 2, None], flat_depths)
     behind = z < min_depth
-    grid_x = (x / z).div_((src_width - 1) / 2).sub_(1)
-    grid_y = (y / z).div_((src_height - 1) / 2).sub_(1)
-    grid = torch.stack((grid_x, grid_y), dim=-1)
-    # Three half-widths outside the image: bilinear zero padding reads exactly zero there.
-    grid = grid.masked_fill(behind[..., None], -3.0)
-    valid = (grid.abs() <= 1).all(dim=-1)
-    grid = grid.reshape(batch, num_depths * height, width, 2)
-    return grid, valid.reshape(batch, num_depths, height, width)
+    # In front of the camera this is z itself; behind it, where the grid is overwritten, it keeps the
+    # gradient of the division finite (a zero z would make it 0 / 0).
+    safe_z = z.clamp_min(min_depth)
+    grid = z.new_empty(batch, num_depths, height * width, 2)
+    valid = None
+    for axis, size in ((0, src_width), (1, src_height)):
+        coord = torch.addcmul(translation[:, axis, :, None], rays[:, axis, None], flat_depths)
+        coord = (coord / safe_z).div_((size - 1) / 2).sub_(1)
+        # Three half-widths outside the image: bilinear zero padding reads exactly zero there.
+        coord = coord.masked_fill_(behind, -3.0)
+        if with_valid:
+            # A few ulps of slack: a point exactly on the border (the last column of an identity warp, say)
+            # must not flip to invalid on the rounding of the divide.
+            inside = coord.abs() <= 1 + 8 * torch.finfo(coord.dtype).eps
+            valid = inside if valid is None else valid.logical_and_(inside)
+        grid[..., axis] = coord
+    grid = grid.view(batch, num_depths * height, width, 2)
+    return grid, None if valid is None else valid.view(batch, num_depths, height, width)
 
 
 def warp_features(
@@ -82,7 +115,7 @@ def warp_features(
     src_pix_from_ref_pix: torch.Tensor,
     *,
     depth_chunk: int | None = None,
-    min_depth: float = 1e-6,
+    min_depth: float = MIN_SOURCE_DEPTH,
 ) -> Warped:
     """Warp source features onto the reference grid at every depth hypothesis.
 
@@ -110,26 +143,49 @@ def warp_features(
             "src_pix_from_ref_pix": (src_pix_from_ref_pix, "B 4 4"),
         }
     )
-    batch, channels, num_depths = dims["B"], dims["C"], dims["D"]
-    height, width, src_height, src_width = dims["H"], dims["W"], dims["Hs"], dims["Ws"]
     if depth_chunk is not None and depth_chunk < 1:
         raise ValueError(f"depth_chunk: expected a positive chunk size or None, got {depth_chunk}")
-    chunk = num_depths if depth_chunk is None else min(depth_chunk, num_depths)
-    transform = src_pix_from_ref_pix.to(depths.dtype)
-
-    def warp_chunk(start: int, stop: int) -> tuple[torch.Tensor, torch.Tensor]:
-        grid, valid = sampling_grid(depths[:, start:stop], transform, src_height, src_width, min_depth=min_depth)
-        sampled = F.grid_sample(
-            src_features, grid.to(src_features.dtype), mode="bilinear", padding_mode="zeros", align_corners=True
-        )
-        return sampled.view(batch, channels, stop - start, height, width), valid
-
-    if chunk == num_depths:
-        return Warped(*warp_chunk(0, num_depths))
+    batch, channels, num_depths, height, width = dims["B"], dims["C"], dims["D"], dims["H"], dims["W"]
+    chunks = _warp_chunks(src_features, depths, src_pix_from_ref_pix, depth_chunk, min_depth, with_valid=True)
+    if depth_chunk is None or depth_chunk >= num_depths:
+        _, _, features, valid = next(chunks)
+        return Warped(features, valid)
     # Filling preallocated outputs keeps the peak at output + one chunk (a cat would hold two outputs).
     features = src_features.new_empty(batch, channels, num_depths, height, width)
     valid = torch.empty(batch, num_depths, height, width, dtype=torch.bool, device=depths.device)
+    for start, stop, sampled, chunk_valid in chunks:
+        features[:, :, start:stop], valid[:, start:stop] = sampled, chunk_valid
+    return Warped(features, valid)
+
+
+def _warp_chunks(
+    src_features: torch.Tensor,
+    depths: torch.Tensor,
+    src_pix_from_ref_pix: torch.Tensor,
+    depth_chunk: int | None,
+    min_depth: float,
+    *,
+    with_valid: bool,
+) -> Iterator[tuple[int, int, torch.Tensor, torch.Tensor | None]]:
+    """Yield ``(start, stop, features (B, C, stop - start, H, W), valid or None)`` per chunk of hypotheses.
+
+    Shapes are checked by the callers. The rays are rotated once for all chunks.
+    """
+    batch, channels = src_features.shape[:2]
+    num_depths, height, width = depths.shape[1:]
+    src_height, src_width = src_features.shape[2:]
+    chunk = num_depths if depth_chunk is None else min(depth_chunk, num_depths)
+    rays, translation = _rays(src_pix_from_ref_pix.to(depths.dtype), height, width)
+    if channels >= 8:
+        # Same result, bit for bit; with channels innermost the four corners of all channels share a few cache
+        # lines, which makes grid_sample 10-30% faster on CPU for feature maps (not for 1-3 channel images).
+        src_features = src_features.contiguous(memory_format=torch.channels_last)
     for start in range(0, num_depths, chunk):
         stop = min(start + chunk, num_depths)
-        features[:, :, start:stop], valid[:, start:stop] = warp_chunk(start, stop)
-    return Warped(features, valid)
+        grid, valid = _grid(
+            depths[:, start:stop], rays, translation, src_height, src_width, min_depth, with_valid=with_valid
+        )
+        sampled = F.grid_sample(
+            src_features, grid.to(src_features.dtype), mode="bilinear", padding_mode="zeros", align_corners=True
+        )
+        yield start, stop, sampled.view(batch, channels, stop - start, height, width), valid

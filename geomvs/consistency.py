@@ -1,0 +1,467 @@
+"""Geometric consistency of depth maps across views: the MVSNet-family reprojection check.
+
+A reference pixel ``(u, v)`` with depth ``d`` is lifted to 3D and projected into a source view at
+``(x, y)``; the source depth there (bilinear, pixel centres at integers) is lifted back to 3D and
+projected into the reference view at ``(x', y')`` with depth ``d'``. The source agrees with the
+reference when ``|(x', y') - (u, v)|`` and ``|d' - d| / d`` are small. Every function here is
+vectorised over the ``S`` source views of a reference view.
+
+Relation to the official numpy/OpenCV code: it samples the source depth with ``cv2.remap``, whose
+bilinear weights are quantised to 1/32 pixel and which blends the image border with zeros. Here
+sampling is exact bilinear and a source sample counts only where ``(x, y)`` lies inside the source
+image (``0 <= x <= W - 1``, ``0 <= y <= H - 1``), in front of both cameras, with positive depths, so
+results match it to interpolation precision rather than bit for bit.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+
+from geomvs._checks import check_finite, check_shapes
+from geomvs.cameras import pixel_transform, projection_matrix
+
+__all__ = [
+    "Reprojection",
+    "GeometricConsistency",
+    "FilteredDepth",
+    "DYNAMIC_LEVELS",
+    "reproject_depth",
+    "geometric_consistency",
+    "filter_depth",
+    "dynamic_consistency",
+]
+
+# TransMVSNet's dynamic levels: level i passes a view when dist < i / 4 px and rel < i / 1300.
+DYNAMIC_LEVELS: tuple[int, ...] = tuple(range(2, 11))
+
+
+class Reprojection(NamedTuple):
+    """The round trip reference -> source -> reference of every reference pixel.
+
+    Entries where ``valid`` is False are set to zero.
+
+    Attributes:
+        src_xy: shape `(B, S, H, W, 2)`: the reference point projected into each source view, (x, y).
+        src_depth: shape `(B, S, H, W)`: the source depth sampled bilinearly there.
+        reprojected_xy: shape `(B, S, H, W, 2)`: the lifted source sample projected back into the reference.
+        reprojected_depth: shape `(B, S, H, W)`: its z-depth in the reference camera.
+        valid: shape `(B, S, H, W)`: reference depth > 0, point in front of the source camera and inside
+            the source image, sampled source depth > 0 and reprojected depth > 0.
+    """
+
+    src_xy: torch.Tensor
+    src_depth: torch.Tensor
+    reprojected_xy: torch.Tensor
+    reprojected_depth: torch.Tensor
+    valid: torch.Tensor
+
+
+class GeometricConsistency(NamedTuple):
+    """Per-source-view consistency of a reference depth map.
+
+    Attributes:
+        masks: shape `(B, S, H, W)`: source view s agrees with the reference pixel.
+        num_consistent: shape `(B, H, W)`: number of agreeing source views.
+        depth: shape `(B, H, W)`: mean of the reference depth and the agreeing reprojected depths (the
+            official ``depth_est_averaged``).
+        points: shape `(B, H, W, 3)`: world points, mean of the reference point and the agreeing
+            reprojected source points.
+    """
+
+    masks: torch.Tensor
+    num_consistent: torch.Tensor
+    depth: torch.Tensor
+    points: torch.Tensor
+
+
+class FilteredDepth(NamedTuple):
+    """A reference depth map filtered by its source views.
+
+    Attributes:
+        mask: shape `(B, H, W)`: pixels kept.
+        depth: shape `(B, H, W)`: averaged depth (see :class:`GeometricConsistency`), at every pixel.
+        points: shape `(B, H, W, 3)`: averaged world points, at every pixel.
+        num_consistent: shape `(B, H, W)`: number of agreeing source views (for the dynamic check:
+            agreeing at its loosest level, 10).
+    """
+
+    mask: torch.Tensor
+    depth: torch.Tensor
+    points: torch.Tensor
+    num_consistent: torch.Tensor
+
+
+class _RoundTrip(NamedTuple):
+    """Planar internals of the round trip, ``N = H * W``; entries where ``valid`` is False are finite garbage."""
+
+    grid: torch.Tensor  # (B, S, 2, N): source (x, y) normalised to [-1, 1] (align_corners=True), clamped to [-2, 2]
+    src_depth: torch.Tensor  # (B, S, N): bilinear source depth
+    back: torch.Tensor  # (B, S, 3, N): reference homogeneous pixel (x' d', y' d', d')
+    valid: torch.Tensor  # (B, S, N)
+
+
+def _check_inputs(
+    ref_depth: torch.Tensor,
+    src_depths: torch.Tensor,
+    ref_intrinsics: torch.Tensor,
+    ref_extrinsics: torch.Tensor,
+    src_intrinsics: torch.Tensor,
+    src_extrinsics: torch.Tensor,
+) -> dict[str, int]:
+    dims = check_shapes(
+        {
+            "ref_depth": (ref_depth, "B H W"),
+            "src_depths": (src_depths, "B S Hs Ws"),
+            "ref_intrinsics": (ref_intrinsics, "B 3 3"),
+            "ref_extrinsics": (ref_extrinsics, "B 4 4"),
+            "src_intrinsics": (src_intrinsics, "B S 3 3"),
+            "src_extrinsics": (src_extrinsics, "B S 4 4"),
+        }
+    )
+    if not ref_depth.is_floating_point() or src_depths.dtype != ref_depth.dtype:
+        raise ValueError(
+            f"ref_depth, src_depths: expected one floating dtype, got {ref_depth.dtype} and {src_depths.dtype}"
+        )
+    if dims["Hs"] < 2 or dims["Ws"] < 2:
+        raise ValueError(f"src_depths: expected source maps of at least 2x2 pixels, got shape {tuple(src_depths.shape)}")
+    for name, tensor in (
+        ("ref_depth", ref_depth),
+        ("src_depths", src_depths),
+        ("ref_intrinsics", ref_intrinsics),
+        ("ref_extrinsics", ref_extrinsics),
+        ("src_intrinsics", src_intrinsics),
+        ("src_extrinsics", src_extrinsics),
+    ):
+        # min and max are NaN or infinite exactly when some entry is: one cheap pass over big depth
+        # maps, and check_finite only to word the error.
+        if tensor.numel() and not bool(torch.isfinite(torch.stack(torch.aminmax(tensor))).all()):
+            check_finite(name, tensor)
+    return dims
+
+
+def _flat_pixels(height: int, width: int, like: torch.Tensor) -> torch.Tensor:
+    """Integer pixel centres as planar ``(2, H*W)`` rows (u, v), row-major, in ``like``'s dtype and device."""
+    v, u = torch.meshgrid(
+        torch.arange(height, dtype=like.dtype, device=like.device),
+        torch.arange(width, dtype=like.dtype, device=like.device),
+        indexing="ij",
+    )
+    return torch.stack((u.reshape(-1), v.reshape(-1)))
+
+
+def _round_trip(
+    ref_depth: torch.Tensor,
+    src_depths: torch.Tensor,
+    ref_intrinsics: torch.Tensor,
+    ref_extrinsics: torch.Tensor,
+    src_intrinsics: torch.Tensor,
+    src_extrinsics: torch.Tensor,
+) -> _RoundTrip:
+    # Everything per pixel is planar (..., k, N) and out of place: on CPU, elementwise kernels over a
+    # contiguous last dimension are several times faster than over small interleaved ones.
+    batch, views, src_h, src_w = src_depths.shape
+    height, width = ref_depth.shape[-2:]
+    dtype, device = ref_depth.dtype, ref_depth.device
+    # The composed pixel maps mix focal lengths with translations (both ~1e3 in DTU's mm): composing
+    # and inverting them in float64 keeps them exact to the working precision (MPS has no float64).
+    work = dtype if device.type == "mps" else torch.float64
+    ref_k = ref_intrinsics[:, None].expand(-1, views, -1, -1).to(work)
+    ref_e = ref_extrinsics[:, None].expand(-1, views, -1, -1).to(work)
+    src_k, src_e = src_intrinsics.to(work), src_extrinsics.to(work)
+    src_from_ref = pixel_transform(ref_k, ref_e, src_k, src_e)  # (B, S, 4, 4)
+    ref_from_src = torch.linalg.inv(src_from_ref)[..., :3, :]
+    src_from_ref = src_from_ref[..., :3, :]
+    # grid_sample's align_corners=True coordinates t = x * sx - 1 are folded into the matrices:
+    # (x z, y z, z) -> (t_x z, t_y z, z) on the way out, (t_x, t_y, 1) d -> (x d, y d, d) on the way back.
+    scale_x, scale_y = 2.0 / (src_w - 1), 2.0 / (src_h - 1)
+    to_grid = torch.tensor([[scale_x, 0.0, -1.0], [0.0, scale_y, -1.0], [0.0, 0.0, 1.0]], dtype=work, device=device)
+    from_grid = torch.tensor(
+        [[1 / scale_x, 0.0, 1 / scale_x], [0.0, 1 / scale_y, 1 / scale_y], [0.0, 0.0, 1.0]], dtype=work, device=device
+    )
+    fwd_map = (to_grid @ src_from_ref).to(dtype).reshape(batch, 3 * views, 4).contiguous()
+    back_map = ref_from_src.clone()
+    back_map[..., :3] = ref_from_src[..., :3] @ from_grid
+    back_map = back_map.to(dtype)
+    # BLAS takes the fast path only for contiguous operands.
+    back_rot = back_map[..., :2].reshape(batch * views, 3, 2).contiguous()
+    back_col = back_map[..., 2:3].reshape(batch * views, 3, 1)
+    back_shift = back_map[..., 3:].reshape(batch * views, 3, 1)
+
+    depth = ref_depth.reshape(batch, 1, -1)
+    ref_h = torch.cat(
+        (_flat_pixels(height, width, ref_depth)[None] * depth, depth, torch.ones_like(depth)), dim=1
+    )  # (B, 4, N): (u d, v d, d, 1)
+    fwd = torch.bmm(fwd_map, ref_h).reshape(batch, views, 3, -1)  # one GEMM for all source views
+    src_z = fwd[:, :, 2]
+    tiny = torch.finfo(dtype).tiny
+    # Behind the camera the quotient is meaningless but must stay finite (CUDA reads a NaN grid as
+    # pixel 0): the clamps keep it finite and off the image, and `inside` drops it anyway.
+    grid = (fwd[:, :, :2] / src_z.clamp(min=tiny)[:, :, None]).clamp(-2.0, 2.0)
+    # A few ulps of slack keep pixel centres that land exactly on the border (a source camera equal to
+    # the reference, say) inside despite rounding; bilinear weights there are ~1e-6 off the border.
+    edge = 1 + 32 * torch.finfo(dtype).eps
+    inside = (torch.maximum(grid[:, :, 0].abs(), grid[:, :, 1].abs()) <= edge) & (src_z > 0) & (depth > 0)
+
+    sampled = F.grid_sample(
+        src_depths.reshape(batch * views, 1, src_h, src_w),
+        grid.reshape(batch * views, 2, 1, -1).permute(0, 2, 3, 1),
+        mode="bilinear",
+        padding_mode="zeros",
+        align_corners=True,
+    ).reshape(batch * views, 1, -1)
+
+    # (x' d', y' d', d') = R_back @ (t_x, t_y, 1) * d_src + shift.
+    rotated = torch.bmm(back_rot, grid.reshape(batch * views, 2, -1)) + back_col
+    back = torch.addcmul(back_shift, rotated, sampled).reshape(batch, views, 3, -1)
+    sampled = sampled.reshape(batch, views, -1)
+    valid = inside & (sampled > 0) & (back[:, :, 2] > 0)
+    return _RoundTrip(grid, sampled, back, valid)
+
+
+def _errors(trip: _RoundTrip, ref_depth: torch.Tensor, *, depth_scale: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Reprojection distance and ``depth_scale`` times the relative depth difference, ``(B, S, N)`` each.
+
+    Never NaN: where the round trip is invalid the values are finite garbage or inf.
+    """
+    batch, height, width = ref_depth.shape
+    back_z = trip.back[:, :, 2]
+    tiny = torch.finfo(ref_depth.dtype).tiny
+    offset = trip.back[:, :, :2] / back_z.clamp(min=tiny)[:, :, None] - _flat_pixels(height, width, ref_depth)
+    dist = torch.hypot(offset[:, :, 0], offset[:, :, 1])
+    depth = ref_depth.reshape(batch, 1, -1)
+    # One division per pixel instead of per pixel and view.
+    rel = (back_z - depth).abs() * (depth_scale / depth.clamp(min=tiny))
+    return dist, rel
+
+
+def _count_dtype(views: int) -> torch.dtype:
+    """The narrowest integer type that counts up to ``views``: reductions into uint8 are much faster."""
+    return torch.uint8 if views < 256 else torch.int64
+
+
+def _averaged(
+    trip: _RoundTrip,
+    agree: torch.Tensor,
+    count: torch.Tensor,
+    ref_depth: torch.Tensor,
+    ref_intrinsics: torch.Tensor,
+    ref_extrinsics: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean depth ``(B, H, W)`` and mean world point ``(B, H, W, 3)`` over the reference and agreeing views."""
+    batch, height, width = ref_depth.shape
+    dtype = ref_depth.dtype
+    summed = (trip.back * agree.to(dtype)[:, :, None]).sum(dim=1)  # (B, 3, N)
+    depth = ref_depth.reshape(batch, 1, -1)
+    own = torch.cat((_flat_pixels(height, width, ref_depth)[None] * depth, depth), dim=1)
+    mean = (summed + own) / (count.reshape(batch, 1, -1) + 1).to(dtype)  # mean of (x d, y d, d)
+    # (x d, y d, d, 1) -> world is the inverse projection matrix, so the mean homogeneous pixel maps to
+    # the mean world point. One GEMM, the same map as cameras.unproject without its per-point overhead.
+    work = dtype if ref_depth.device.type == "mps" else torch.float64
+    world_from_pix = torch.linalg.inv(projection_matrix(ref_intrinsics.to(work), ref_extrinsics.to(work)))
+    world_from_pix = world_from_pix[:, :3].to(dtype)
+    points = torch.baddbmm(world_from_pix[:, :, 3:], world_from_pix[:, :, :3].contiguous(), mean)
+    return mean[:, 2].reshape(batch, height, width), points.transpose(1, 2).reshape(batch, height, width, 3)
+
+
+def reproject_depth(
+    ref_depth: torch.Tensor,
+    src_depths: torch.Tensor,
+    ref_intrinsics: torch.Tensor,
+    ref_extrinsics: torch.Tensor,
+    src_intrinsics: torch.Tensor,
+    src_extrinsics: torch.Tensor,
+) -> Reprojection:
+    """Project every reference pixel into each source view and back with the source depth found there.
+
+    Differentiable in both depth maps (bilinear sampling) and the cameras.
+
+    Args:
+        ref_depth: shape `(B, H, W)`: reference z-depth (<= 0 marks a missing depth).
+        src_depths: shape `(B, S, Hs, Ws)`: source z-depths.
+        ref_intrinsics: shape `(B, 3, 3)`.
+        ref_extrinsics: shape `(B, 4, 4)`: world-to-camera.
+        src_intrinsics: shape `(B, S, 3, 3)`.
+        src_extrinsics: shape `(B, S, 4, 4)`.
+
+    Returns:
+        :class:`Reprojection` with `(B, S, H, W)` maps.
+
+    Raises:
+        ValueError: on mismatched shapes, non-floating or differing depth dtypes, or non-finite inputs.
+
+    >>> cams = torch.eye(3)[None], torch.eye(4)[None]
+    >>> out = reproject_depth(torch.ones(1, 4, 5), torch.ones(1, 2, 4, 5), *cams,
+    ...                       torch.eye(3).expand(1, 2, 3, 3), torch.eye(4).expand(1, 2, 4, 4))
+    >>> out.reprojected_xy.shape, out.valid.shape
+    (torch.Size([1, 2, 4, 5, 2]), torch.Size([1, 2, 4, 5]))
+    """
+    dims = _check_inputs(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics)
+    trip = _round_trip(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics)
+    batch, views, height, width = dims["B"], dims["S"], dims["H"], dims["W"]
+    valid = trip.valid[:, :, None]
+    zero = torch.zeros((), dtype=ref_depth.dtype, device=ref_depth.device)
+    half_size = torch.tensor(
+        [(dims["Ws"] - 1) / 2, (dims["Hs"] - 1) / 2], dtype=ref_depth.dtype, device=ref_depth.device
+    )[:, None]
+    src_xy = torch.where(valid, (trip.grid + 1) * half_size, zero)
+    back_z = trip.back[:, :, 2:]
+    back_xy = torch.where(valid, trip.back[:, :, :2] / torch.where(valid, back_z, 1.0), zero)
+    return Reprojection(
+        src_xy=src_xy.transpose(-1, -2).reshape(batch, views, height, width, 2),
+        src_depth=torch.where(trip.valid, trip.src_depth, zero).reshape(batch, views, height, width),
+        reprojected_xy=back_xy.transpose(-1, -2).reshape(batch, views, height, width, 2),
+        reprojected_depth=torch.where(valid, back_z, zero).reshape(batch, views, height, width),
+        valid=trip.valid.reshape(batch, views, height, width),
+    )
+
+
+def geometric_consistency(
+    ref_depth: torch.Tensor,
+    src_depths: torch.Tensor,
+    ref_intrinsics: torch.Tensor,
+    ref_extrinsics: torch.Tensor,
+    src_intrinsics: torch.Tensor,
+    src_extrinsics: torch.Tensor,
+    *,
+    pixel_threshold: float = 1.0,
+    depth_threshold: float = 0.01,
+) -> GeometricConsistency:
+    """Which source views agree with each reference pixel (MVSNet's ``check_geometric_consistency``).
+
+    A view agrees where the round trip is valid, ``dist < pixel_threshold`` and
+    ``|d' - d| / d < depth_threshold``.
+
+    Args:
+        ref_depth: shape `(B, H, W)`.
+        src_depths: shape `(B, S, Hs, Ws)`.
+        ref_intrinsics: shape `(B, 3, 3)`.
+        ref_extrinsics: shape `(B, 4, 4)`.
+        src_intrinsics: shape `(B, S, 3, 3)`.
+        src_extrinsics: shape `(B, S, 4, 4)`.
+        pixel_threshold: reprojection distance bound in reference pixels.
+        depth_threshold: relative depth difference bound.
+
+    Returns:
+        :class:`GeometricConsistency`.
+    """
+    dims = _check_inputs(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics)
+    trip = _round_trip(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics)
+    dist, rel = _errors(trip, ref_depth)
+    agree = trip.valid & (dist < pixel_threshold) & (rel < depth_threshold)
+    count = agree.sum(dim=1, dtype=_count_dtype(dims["S"]))
+    mean_depth, points = _averaged(trip, agree, count, ref_depth, ref_intrinsics, ref_extrinsics)
+    count = count.to(torch.int64).reshape(dims["B"], dims["H"], dims["W"])
+    masks = agree.reshape(dims["B"], dims["S"], dims["H"], dims["W"])
+    return GeometricConsistency(masks, count, mean_depth, points)
+
+
+def filter_depth(
+    ref_depth: torch.Tensor,
+    src_depths: torch.Tensor,
+    ref_intrinsics: torch.Tensor,
+    ref_extrinsics: torch.Tensor,
+    src_intrinsics: torch.Tensor,
+    src_extrinsics: torch.Tensor,
+    *,
+    min_views: int = 3,
+    pixel_threshold: float = 1.0,
+    depth_threshold: float = 0.01,
+) -> FilteredDepth:
+    """Keep reference pixels that at least ``min_views`` source views agree with (MVSNet's rule).
+
+    Args:
+        ref_depth: shape `(B, H, W)`.
+        src_depths: shape `(B, S, Hs, Ws)`.
+        ref_intrinsics: shape `(B, 3, 3)`.
+        ref_extrinsics: shape `(B, 4, 4)`.
+        src_intrinsics: shape `(B, S, 3, 3)`.
+        src_extrinsics: shape `(B, S, 4, 4)`.
+        min_views: agreeing views needed (MVSNet and CasMVSNet use 3, TransMVSNet's DTU script 5).
+        pixel_threshold: see :func:`geometric_consistency`.
+        depth_threshold: see :func:`geometric_consistency`.
+
+    Returns:
+        :class:`FilteredDepth`.
+
+    Raises:
+        ValueError: if ``min_views < 1``, or on bad inputs.
+    """
+    if int(min_views) < 1:
+        raise ValueError(f"min_views: expected at least 1, got {min_views}")
+    result = geometric_consistency(
+        ref_depth,
+        src_depths,
+        ref_intrinsics,
+        ref_extrinsics,
+        src_intrinsics,
+        src_extrinsics,
+        pixel_threshold=pixel_threshold,
+        depth_threshold=depth_threshold,
+    )
+    mask = result.num_consistent >= int(min_views)
+    return FilteredDepth(mask, result.depth, result.points, result.num_consistent)
+
+
+def dynamic_consistency(
+    ref_depth: torch.Tensor,
+    src_depths: torch.Tensor,
+    ref_intrinsics: torch.Tensor,
+    ref_extrinsics: torch.Tensor,
+    src_intrinsics: torch.Tensor,
+    src_extrinsics: torch.Tensor,
+    *,
+    thres_view: int = 3,
+) -> FilteredDepth:
+    """TransMVSNet's dynamic consistency check (from D2HC-RMVSNet / AA-RMVSNet).
+
+    Level ``i`` (2 to 10) passes a source view when the round trip is valid, ``dist < i / 4`` px and
+    ``|d' - d| / d < i / 1300``. With ``S`` source views a pixel is kept when at least ``thres_view``
+    views pass level 10, or when, for some ``i`` in ``2 .. min(S, 10)``, at least ``i`` views pass
+    level ``i``. Its depth (and point) is the mean over the reference and the views passing level 10.
+
+    Args:
+        ref_depth: shape `(B, H, W)`.
+        src_depths: shape `(B, S, Hs, Ws)`.
+        ref_intrinsics: shape `(B, 3, 3)`.
+        ref_extrinsics: shape `(B, 4, 4)`.
+        src_intrinsics: shape `(B, S, 3, 3)`.
+        src_extrinsics: shape `(B, S, 4, 4)`.
+        thres_view: views passing level 10 that suffice on their own (official default 3).
+
+    Returns:
+        :class:`FilteredDepth`, ``num_consistent`` counting the views that pass level 10.
+
+    Raises:
+        ValueError: if ``thres_view < 1``, or on bad inputs.
+    """
+    if int(thres_view) < 1:
+        raise ValueError(f"thres_view: expected at least 1, got {thres_view}")
+    dims = _check_inputs(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics)
+    trip = _round_trip(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics)
+    batch, views, height, width = dims["B"], dims["S"], dims["H"], dims["W"]
+    top = DYNAMIC_LEVELS[-1]
+    # Level i passes iff 4 dist < i and 1300 rel < i, i.e. iff floor(max(4 dist, 1300 rel)) <= i - 1:
+    # one integer code per view, clamped to `top` (passes no level) and forced there where invalid.
+    # The thresholds grow with i, so passing a level implies passing all the higher ones.
+    dist, scaled_rel = _errors(trip, ref_depth, depth_scale=1300.0)
+    code = torch.maximum(dist * 4, scaled_rel).clamp(max=top).to(torch.uint8)
+    code = torch.maximum(code, (~trip.valid).to(torch.uint8) * top)
+    count_dtype = _count_dtype(views)
+    histogram = torch.zeros(batch, top + 1, code.shape[-1], dtype=count_dtype, device=code.device)
+    histogram.scatter_add_(1, code.long(), torch.ones((), dtype=count_dtype, device=code.device).expand(code.shape))
+    # Running sum over codes: at_most = #views with code <= j, i.e. passing level j + 1.
+    at_most = histogram[:, 0]
+    keep = torch.zeros_like(at_most, dtype=torch.bool)
+    for j in range(1, top):
+        at_most = at_most + histogram[:, j]
+        if DYNAMIC_LEVELS[0] <= j + 1 <= min(views, top):
+            keep |= at_most >= j + 1
+    count = at_most  # views passing level 10
+    keep |= count >= int(thres_view)
+    mean_depth, points = _averaged(trip, code < top, count, ref_depth, ref_intrinsics, ref_extrinsics)
+    return FilteredDepth(
+        keep.reshape(batch, height, width), mean_depth, points, count.to(torch.int64).reshape(batch, height, width)
+    )

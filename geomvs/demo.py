@@ -1,0 +1,172 @@
+"""The README's main job on the embedded default: a synthetic scene reconstructed end to end.
+
+A procedural scene (geomvs.synthetic) is rendered from a ring of cameras with exact depth; every view's
+depth is estimated by the weight-free plane sweep (geomvs.plane_sweep), filtered by geometric
+consistency and fused into one coloured point cloud (geomvs.fusion), then scored against the ground
+truth (geomvs.metrics). Everything is written under the output folder: per-view depth and confidence
+PFMs, PNG previews, ``fused.ply``, ``ground_truth.ply`` and ``scores.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from geomvs.cameras import MultiViewCameras, depth_to_points, project
+from geomvs.fusion import fuse_depth_maps, write_ply
+from geomvs.io import ViewPair, select_views, view_selection_scores, write_pair_txt, write_pfm
+from geomvs.io._atomic import atomic_write_bytes
+from geomvs.metrics import depth_metrics, dtu_scores
+from geomvs.plane_sweep import plane_sweep_depth
+from geomvs.synthetic import random_scene, render, ring_cameras
+from geomvs.visualize import colorize, save_png
+
+__all__ = ["DemoConfig", "run_demo"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """Settings of the demo; the defaults run in about a minute on a 2-core laptop CPU."""
+
+    seed: int = 0
+    num_views: int = 10
+    height: int = 128
+    width: int = 160
+    num_sources: int = 4
+    num_depths: int = 128
+    conf_threshold: float = 0.3
+    min_views: int = 2
+
+
+def sparse_view_pairs(depths: torch.Tensor, cameras: MultiViewCameras, *, num_src: int, stride: int = 8) -> list[ViewPair]:
+    """MVSNet's view selection from a sparse point set, as a structure-from-motion model would give.
+
+    Points are every ``stride``-th pixel of each view's depth map; a point counts as seen by a view when
+    it projects inside that view with a depth within 1% of the view's own depth there.
+
+    Args:
+        depths: shape `(V, H, W)`: depth maps (0 = no surface).
+        cameras: batch 1, V views.
+        num_src: source views kept per reference.
+        stride: pixel stride of the sparse points.
+
+    Returns:
+        One :class:`~geomvs.io.ViewPair` per view.
+    """
+    views, height, width = depths.shape
+    k, e = cameras.intrinsics[0], cameras.extrinsics[0]
+    grid = torch.zeros(height, width, dtype=torch.bool)
+    grid[::stride, ::stride] = True
+    world = depth_to_points(depths, k, e)
+    points = world[(depths > 0) & grid].to(k.dtype)
+    uv, z = project(points[None].expand(views, -1, -1), k, e)
+    u, v = uv[..., 0].round().long(), uv[..., 1].round().long()
+    inside = (z > 0) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    seen = depths[torch.arange(views)[:, None], v.clamp(0, height - 1), u.clamp(0, width - 1)]
+    visible = inside & ((seen - z).abs() < 0.01 * z)
+    scores = view_selection_scores(points.numpy(), visible.T.numpy(), cameras.centers()[0].numpy())
+    return select_views(scores, num_src=num_src)
+
+
+def run_demo(out_dir: str | Path, config: DemoConfig = DemoConfig(), *, progress: bool = True) -> dict:
+    """Run the whole synthetic reconstruction and return the scores (also written to ``scores.json``).
+
+    Args:
+        out_dir: output folder (created).
+        config: :class:`DemoConfig`.
+        progress: show progress bars.
+
+    Returns:
+        The scores as a dict (depth metrics over all views, point-cloud accuracy / completeness).
+    """
+    out = Path(out_dir)
+    (out / "depth").mkdir(parents=True, exist_ok=True)
+    (out / "preview").mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+
+    scene = random_scene(config.seed)
+    rig = ring_cameras(config.num_views, height=config.height, width=config.width, seed=config.seed)
+    rendering = render(scene, rig.intrinsics, rig.extrinsics, rig.height, rig.width, dtype=torch.float64)
+    images = rendering.images.float()
+    gt_depths = rendering.depths
+    cameras = MultiViewCameras(rig.intrinsics[None], rig.extrinsics[None], rig.height, rig.width)
+    pairs = sparse_view_pairs(gt_depths, cameras, num_src=config.num_sources)
+    write_pair_txt(out / "pair.txt", pairs)
+    covered = gt_depths[rendering.mask]
+    depth_min = float(covered.min()) * 0.95
+    depth_max = float(covered.max()) * 1.05
+    interval = (depth_max - depth_min) / (config.num_depths - 1)
+
+    cameras32 = cameras.to(torch.float32)
+    est_depths = torch.zeros(config.num_views, rig.height, rig.width)
+    confidences = torch.zeros_like(est_depths)
+    for pair in tqdm(pairs, desc="plane sweep", unit="view", disable=not progress):
+        views = [pair.ref_view, *pair.src_views]
+        result = plane_sweep_depth(
+            images[None, views],
+            cameras32.select(views),
+            torch.tensor([depth_min]),
+            torch.tensor([depth_max]),
+            num_depths=config.num_depths,
+        )
+        est_depths[pair.ref_view] = result.depth[0]
+        confidences[pair.ref_view] = result.confidence[0]
+        name = f"{pair.ref_view:08d}"
+        write_pfm(out / "depth" / f"{name}.pfm", result.depth[0])
+        write_pfm(out / "depth" / f"{name}_conf.pfm", result.confidence[0])
+        gt = gt_depths[pair.ref_view].float()
+        mask = rendering.mask[pair.ref_view]
+        span = dict(vmin=depth_min, vmax=depth_max)
+        row = np.concatenate(
+            [
+                np.round(images[pair.ref_view].permute(1, 2, 0).numpy() * 255).astype(np.uint8),
+                colorize(gt, mask=mask, **span),
+                colorize(result.depth[0], **span),
+                colorize(result.confidence[0], vmin=0.0, vmax=1.0),
+            ],
+            axis=1,
+        )
+        save_png(out / "preview" / f"{name}.png", row)
+
+    fused = fuse_depth_maps(
+        est_depths,
+        confidences,
+        images,
+        rig.intrinsics.float(),
+        rig.extrinsics.float(),
+        [(p.ref_view, p.src_views) for p in pairs],
+        conf_threshold=config.conf_threshold,
+        min_views=config.min_views,
+        progress=progress,
+    )
+    write_ply(out / "fused.ply", fused.points, fused.colors)
+    gt_points = _ground_truth_points(gt_depths, rendering.mask, rig)
+    write_ply(out / "ground_truth.ply", gt_points, np.full((len(gt_points), 3), 200, dtype=np.uint8))
+
+    metrics = depth_metrics(est_depths, gt_depths.float(), rendering.mask, interval=interval)
+    cloud = dtu_scores(fused.points, gt_points, max_dist=20.0, downsample=0.2)
+    scores = {
+        "config": asdict(config),
+        "depth": metrics._asdict(),
+        "point_cloud": cloud._asdict(),
+        "fused_points": int(len(fused.points)),
+        "depth_interval_mm": interval,
+        "seconds": time.perf_counter() - start,
+    }
+    atomic_write_bytes(out / "scores.json", json.dumps(scores, indent=2, default=float).encode())
+    return scores
+
+
+def _ground_truth_points(depths: torch.Tensor, mask: torch.Tensor, rig) -> np.ndarray:
+    """Every covered pixel of the exact depth maps, lifted to the world: the surface the cameras see."""
+    points = depth_to_points(depths, rig.intrinsics, rig.extrinsics)
+    return points[mask].float().numpy()

@@ -1,0 +1,70 @@
+"""Binary PLY point clouds, written through trimesh and atomically.
+
+The file holds one ``vertex`` element: ``float x, y, z`` and, with colours, ``uchar red, green, blue,
+alpha`` (alpha 255; trimesh's layout, read by MeshLab, CloudCompare, Open3D and trimesh itself).
+It goes to a temporary file in the destination's folder first, then replaces the destination, so a
+reader never sees a half-written cloud.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import torch
+import trimesh
+
+from geomvs.io._atomic import atomic_write_bytes
+
+__all__ = ["write_ply"]
+
+
+def _as_numpy(name: str, array: np.ndarray | torch.Tensor) -> np.ndarray:
+    if isinstance(array, torch.Tensor):
+        array = array.detach().cpu().numpy()
+    if not isinstance(array, np.ndarray):
+        raise ValueError(f"{name}: expected a numpy array or torch tensor, got {type(array).__name__}")
+    if array.ndim != 2 or array.shape[1] != 3:
+        raise ValueError(f"{name}: expected shape (N, 3), got {array.shape}")
+    return array
+
+
+def write_ply(
+    path: str | os.PathLike,
+    points: np.ndarray | torch.Tensor,
+    colors: np.ndarray | torch.Tensor | None = None,
+) -> None:
+    """Write a (coloured) point cloud as binary little-endian PLY.
+
+    Args:
+        path: destination file; its folder must exist.
+        points: shape `(N, 3)`: positions, stored as float32.
+        colors: shape `(N, 3)` uint8: RGB per point, or ``None`` for none.
+
+    Raises:
+        ValueError: on bad shapes, non-finite points, or colours that are not uint8.
+        FileNotFoundError: if the destination's folder does not exist.
+    """
+    pts = _as_numpy("points", points)
+    if not np.issubdtype(pts.dtype, np.floating) and not np.issubdtype(pts.dtype, np.integer):
+        raise ValueError(f"points: expected a real-valued array, got dtype {pts.dtype}")
+    pts = pts.astype(np.float32, copy=False)
+    if not np.isfinite(pts).all():
+        raise ValueError(f"points: expected finite values, found {int((~np.isfinite(pts)).sum())} non-finite entries")
+    rgb = None
+    if colors is not None:
+        rgb = _as_numpy("colors", colors)
+        if rgb.dtype != np.uint8:
+            raise ValueError(f"colors: expected dtype uint8, got {rgb.dtype}")
+        if len(rgb) != len(pts):
+            raise ValueError(f"colors: expected {len(pts)} rows (one per point), got {len(rgb)}")
+    if len(pts) == 0:
+        # trimesh cannot build an empty PointCloud; the header alone is a valid empty file.
+        props = ["float x", "float y", "float z"]
+        if rgb is not None:
+            props += ["uchar red", "uchar green", "uchar blue", "uchar alpha"]
+        header = ["ply", "format binary_little_endian 1.0", "element vertex 0"]
+        data = "\n".join(header + [f"property {p}" for p in props] + ["end_header", ""]).encode("ascii")
+    else:
+        data = trimesh.PointCloud(pts, colors=rgb).export(file_type="ply", encoding="binary")
+    atomic_write_bytes(path, data)

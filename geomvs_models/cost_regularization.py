@@ -1,0 +1,94 @@
+"""3D regularisation of the cost volume: CasMVSNet's U-Net ``CostRegNet`` and the per-pixel view-weight net.
+
+Parameter names follow the official TransMVSNet release so its checkpoints load with ``strict=True``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+__all__ = ["ConvBnReLU3d", "DeconvBnReLU3d", "CostRegNet", "PixelwiseNet"]
+
+
+class ConvBnReLU3d(nn.Module):
+    """Conv3d (no bias) -> BatchNorm3d -> ReLU; keys ``conv.*``, ``bn.*``."""
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3, stride: int = 1, padding: int = 1):
+        super().__init__()
+        self.conv = nn.Conv3d(in_channels, out_channels, kernel_size, stride=stride, padding=padding, bias=False)
+        self.bn = nn.BatchNorm3d(out_channels)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.relu(self.bn(self.conv(x)))
+
+
+class DeconvBnReLU3d(nn.Module):
+    """ConvTranspose3d (stride 2, no bias) -> BatchNorm3d -> ReLU, doubling D, H and W."""
+
+    def __init__(self, in_channels: int, out_channels: int):
+        super().__init__()
+        self.conv = nn.ConvTranspose3d(
+            in_channels, out_channels, 3, stride=2, padding=1, output_padding=1, bias=False
+        )
+        self.bn = nn.BatchNorm3d(out_channels)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.relu(self.bn(self.conv(x)))
+
+
+class CostRegNet(nn.Module):
+    """Three-level 3D U-Net from a similarity volume to one logit per hypothesis.
+
+    Args:
+        in_channels: channels of the input volume (1 for TransMVSNet's correlation).
+        base_channels: width of the first level (8 in the official configuration).
+
+    Shapes:
+        input `(B, in_channels, D, H, W)` with D, H, W divisible by 8; output `(B, 1, D, H, W)` logits.
+    """
+
+    def __init__(self, in_channels: int = 1, base_channels: int = 8):
+        super().__init__()
+        c = base_channels
+        self.conv0 = ConvBnReLU3d(in_channels, c)
+        self.conv1 = ConvBnReLU3d(c, 2 * c, stride=2)
+        self.conv2 = ConvBnReLU3d(2 * c, 2 * c)
+        self.conv3 = ConvBnReLU3d(2 * c, 4 * c, stride=2)
+        self.conv4 = ConvBnReLU3d(4 * c, 4 * c)
+        self.conv5 = ConvBnReLU3d(4 * c, 8 * c, stride=2)
+        self.conv6 = ConvBnReLU3d(8 * c, 8 * c)
+        self.conv7 = DeconvBnReLU3d(8 * c, 4 * c)
+        self.conv9 = DeconvBnReLU3d(4 * c, 2 * c)
+        self.conv11 = DeconvBnReLU3d(2 * c, c)
+        self.prob = nn.Conv3d(c, 1, 3, stride=1, padding=1, bias=False)
+
+    def forward(self, volume: torch.Tensor) -> torch.Tensor:
+        conv0 = self.conv0(volume)
+        conv2 = self.conv2(self.conv1(conv0))
+        conv4 = self.conv4(self.conv3(conv2))
+        x = self.conv6(self.conv5(conv4))
+        x = conv4 + self.conv7(x)
+        x = conv2 + self.conv9(x)
+        x = conv0 + self.conv11(x)
+        return self.prob(x)
+
+
+class PixelwiseNet(nn.Module):
+    """Per-pixel view weight from one source view's similarity volume (official TransMVSNet).
+
+    1x1x1 Conv3d-BN-ReLU 1 -> 16 -> 8, Conv3d 8 -> 1, sigmoid, max over depth.
+
+    Shapes:
+        input `(B, D, H, W)` similarity of one view; output `(B, H, W)` weight in (0, 1).
+    """
+
+    def __init__(self):
+        super().__init__()
+        self.conv0 = ConvBnReLU3d(1, 16, kernel_size=1, padding=0)
+        self.conv1 = ConvBnReLU3d(16, 8, kernel_size=1, padding=0)
+        self.conv2 = nn.Conv3d(8, 1, kernel_size=1, stride=1, padding=0)
+
+    def forward(self, similarity: torch.Tensor) -> torch.Tensor:
+        logits = self.conv2(self.conv1(self.conv0(similarity[:, None])))[:, 0]
+        return torch.sigmoid(logits).amax(dim=1)

@@ -1,0 +1,420 @@
+"""Modulated deformable convolution (DCNv2, Zhu et al., CVPR 2019) in plain PyTorch.
+
+For output pixel ``(y, x)`` and kernel tap ``k = (i, j)`` (row-major, ``k = i * kw + j``) the input is read
+at ``(y * stride - pad + i * dil + dy_k, x * stride - pad + j * dil + dx_k)`` by bilinear interpolation
+with zero padding (each corner outside the image contributes 0), scaled by the modulation ``mask_k``,
+and the samples are summed with the kernel weights over channels and taps. Offsets are interleaved per
+tap, ``offset[:, 2k] = dy_k`` and ``offset[:, 2k + 1] = dx_k``: torchvision's ``deform_conv2d`` layout,
+which the official TransMVSNet uses.
+
+How it runs fast without a custom kernel: the input is laid out once as a table of pixel rows
+``(H + 4) * (W + 4) x C`` (channels last, a zero border of 2). One ``F.embedding_bag`` call per chunk
+of output rows gathers the 4 bilinear corners of every (pixel, tap) and sums them with their
+bilinear-times-mask weights (``per_sample_weights``), so the interpolated, modulated columns
+``(pixels, K * C)`` come out in one pass; one GEMM with the ``(O, K * C)`` kernel finishes the chunk.
+Corner positions are computed exactly as torchvision does (no normalised ``grid_sample`` coordinates, so
+integer sample positions stay integer and the offset gradient there is the same one-sided difference).
+Chunks bound the temporaries; the backward pass recomputes each chunk instead of storing the columns.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torch.autograd.function import once_differentiable
+
+from geomvs._checks import check_finite, check_shapes
+
+__all__ = ["modulated_deform_conv2d", "DeformConv2d"]
+
+# Sampled values (K * C per output pixel) gathered per chunk: 2**21 is 8 MB in float32, about the
+# fastest on a 2-core CPU (the working set stays in cache; larger chunks also pay page faults).
+_CHUNK_ELEMENTS = 1 << 21
+_BORDER = 2  # zero rows/columns around the table: a sample fully outside reads two zero pixels
+
+
+class _Layout(NamedTuple):
+    """Static sizes of one call (ints only, so the autograd function can keep it on ``ctx``)."""
+
+    stride: tuple[int, int]
+    padding: tuple[int, int]
+    dilation: tuple[int, int]
+    kernel: tuple[int, int]
+    out_size: tuple[int, int]
+    chunk_rows: int
+
+
+def _pair(value: int | tuple[int, int], name: str, minimum: int) -> tuple[int, int]:
+    pair = (value, value) if isinstance(value, int) else tuple(value)
+    if len(pair) != 2 or not all(isinstance(v, int) and v >= minimum for v in pair):
+        raise ValueError(f"{name}: expected an int or a pair of ints >= {minimum}, got {value!r}")
+    return pair  # type: ignore[return-value]
+
+
+def _padded_table(input: torch.Tensor) -> torch.Tensor:
+    """`(B, C, H, W)` -> `(B, (H + 4) * (W + 4), C)`: channels-last pixel rows with a zero border."""
+    batch, channels, height, width = input.shape
+    b = _BORDER
+    table = input.new_empty(batch, height + 2 * b, width + 2 * b, channels)
+    table[:, :b].zero_()
+    table[:, -b:].zero_()
+    table[:, b:-b, :b].zero_()
+    table[:, b:-b, -b:].zero_()
+    table[:, b:-b, b:-b].copy_(input.permute(0, 2, 3, 1))
+    return table.view(batch, -1, channels)
+
+
+def _tap_origins(layout: _Layout, dtype: torch.dtype, device: torch.device):
+    """Undeformed sample positions, in input pixels: y `(K, Ho, 1)` and x `(K, 1, Wo)`."""
+    (sh, sw), (ph, pw), (dh, dw), (kh, kw) = layout.stride, layout.padding, layout.dilation, layout.kernel
+    out_h, out_w = layout.out_size
+    tap_i = torch.arange(kh, dtype=dtype, device=device).repeat_interleave(kw) * dh
+    tap_j = torch.arange(kw, dtype=dtype, device=device).repeat(kh) * dw
+    out_y = torch.arange(out_h, dtype=dtype, device=device) * sh - ph
+    out_x = torch.arange(out_w, dtype=dtype, device=device) * sw - pw
+    return (tap_i[:, None] + out_y)[:, :, None], (tap_j[:, None] + out_x)[:, None, :]
+
+
+def _corner_steps(width: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """`(1, 4, 1)`: table-row offsets of the 4 corners from the top-left sample, border shift included."""
+    table_w = width + 2 * _BORDER
+    shift = _BORDER * table_w + _BORDER
+    return torch.tensor([shift, shift + 1, shift + table_w, shift + table_w + 1], dtype=dtype, device=device).view(
+        1, 4, 1
+    )
+
+
+def _corners(
+    dy: torch.Tensor,
+    dx: torch.Tensor,
+    mask: torch.Tensor,
+    origin_y: torch.Tensor,
+    origin_x: torch.Tensor,
+    steps: torch.Tensor,
+    in_size: tuple[int, int],
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Table rows and weights of the 4 bilinear corners of every (pixel, tap) of one chunk.
+
+    Args:
+        dy, dx, mask: shape `(K, R, Wo)`: offsets and modulation of the chunk's R output rows.
+        origin_y, origin_x: `(K, R, 1)`, `(K, 1, Wo)`: undeformed positions (``_tap_origins``).
+        steps: `(1, 4, 1)`: corner offsets (``_corner_steps``); its dtype is the index dtype.
+        in_size: the input's (H, W).
+
+    Returns:
+        index `(R * Wo * K, 4)` and weight `(R * Wo * K, 4)`: one bag per (pixel, tap) in that order,
+        corners top-left, top-right, bottom-left, bottom-right. Differentiable in dy, dx and mask.
+    """
+    height, width = in_size
+    taps = dy.shape[0]
+    pos_y = dy + origin_y
+    pos_x = dx + origin_x
+    floor_y = pos_y.detach().floor()
+    floor_x = pos_x.detach().floor()
+    frac_y = pos_y - floor_y
+    frac_x = pos_x - floor_x
+    # Clamping to [-2, H] keeps both corners of a fully outside sample inside the zero border.
+    row = floor_y.clamp_(-_BORDER, height).to(steps.dtype)
+    col = floor_x.clamp_(-_BORDER, width).to(steps.dtype)
+    top_left = torch.add(col, row, alpha=width + 2 * _BORDER).reshape(taps, 1, -1)
+    index = top_left + steps  # (K, 4, R*Wo): planar, so the arithmetic vectorises
+    weight_bottom = mask * frac_y
+    weight_y = torch.stack([mask - weight_bottom, weight_bottom], 1).reshape(taps, 2, 1, -1)
+    weight_x = torch.stack([1 - frac_x, frac_x], 1).reshape(taps, 1, 2, -1)
+    weight = (weight_y * weight_x).reshape(taps * 4, -1)
+    # One 2-D transpose each puts the corners of a bag next to each other.
+    index = index.view(taps * 4, -1).t().contiguous().view(-1, 4)
+    weight = weight.t().contiguous().view(-1, 4)
+    return index, weight
+
+
+def _chunks(batch: int, out_h: int, chunk_rows: int):
+    for b in range(batch):
+        for start in range(0, out_h, chunk_rows):
+            yield b, slice(start, min(out_h, start + chunk_rows))
+
+
+def _position_dtype(dtype: torch.dtype) -> torch.dtype:
+    # Half-precision positions would be off by up to a quarter pixel at 512 px.
+    return torch.promote_types(dtype, torch.float32)
+
+
+def _forward(input, offset, mask, weight, bias, layout: _Layout) -> torch.Tensor:
+    batch, channels, height, width = input.shape
+    out_ch = weight.shape[0]
+    taps = layout.kernel[0] * layout.kernel[1]
+    out_h, out_w = layout.out_size
+    pos_dtype = _position_dtype(offset.dtype)
+    table = _padded_table(input)
+    kernel_t = weight.permute(2, 3, 1, 0).reshape(taps * channels, out_ch)
+    offset = offset.view(batch, taps, 2, out_h, out_w)
+    origin_y, origin_x = _tap_origins(layout, pos_dtype, input.device)
+    # int32 indices make embedding_bag faster; int64 only for tables past 2**31 rows.
+    fits_int32 = (height + 2 * _BORDER) * (width + 2 * _BORDER) < 2**31
+    steps = _corner_steps(width, torch.int32 if fits_int32 else torch.int64, input.device)
+    out = input.new_empty(batch, out_ch, out_h * out_w)
+    for b, rows in _chunks(batch, out_h, layout.chunk_rows):
+        index, sample_weight = _corners(
+            offset[b, :, 0, rows].to(pos_dtype),
+            offset[b, :, 1, rows].to(pos_dtype),
+            mask[b, :, rows].to(pos_dtype),
+            origin_y[:, rows],
+            origin_x,
+            steps,
+            (height, width),
+        )
+        columns = F.embedding_bag(index, table[b], mode="sum", per_sample_weights=sample_weight.to(table.dtype))
+        # (pixels, O) then one transposing copy: faster than a GEMM writing the strided (O, pixels) slice.
+        out[b, :, rows.start * out_w : rows.stop * out_w] = torch.mm(columns.view(-1, taps * channels), kernel_t).t()
+    out = out.view(batch, out_ch, out_h, out_w)
+    if bias is not None:
+        out.add_(bias.view(1, -1, 1, 1))
+    return out
+
+
+class _ModulatedDeformConv2d(torch.autograd.Function):
+    """Chunked forward; the backward recomputes each chunk's columns rather than storing them."""
+
+    @staticmethod
+    def forward(ctx, input, offset, mask, weight, bias, layout: _Layout):
+        ctx.save_for_backward(input, offset, mask, weight)
+        ctx.layout = layout
+        ctx.has_bias = bias is not None
+        return _forward(input, offset, mask, weight, bias, layout)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_out):
+        input, offset, mask, weight = ctx.saved_tensors
+        layout: _Layout = ctx.layout
+        need_input, need_offset, need_mask, need_weight, need_bias = ctx.needs_input_grad[:5]
+        batch, channels, height, width = input.shape
+        out_ch = weight.shape[0]
+        taps = layout.kernel[0] * layout.kernel[1]
+        out_h, out_w = layout.out_size
+        pos_dtype = _position_dtype(offset.dtype)
+        need_geometry = need_offset or need_mask
+
+        table = _padded_table(input)
+        kernel = weight.permute(0, 2, 3, 1).reshape(out_ch, taps * channels)
+        grad_out = grad_out.reshape(batch, out_ch, out_h * out_w)
+        offset5 = offset.view(batch, taps, 2, out_h, out_w)
+        grad_table = torch.zeros_like(table) if need_input else None
+        grad_kernel = torch.zeros_like(kernel) if need_weight else None
+        grad_offset = offset.new_zeros(offset5.shape) if need_offset else None
+        grad_mask = mask.new_zeros(mask.shape) if need_mask else None
+
+        origin_y, origin_x = _tap_origins(layout, pos_dtype, input.device)
+        steps = _corner_steps(width, torch.int64, input.device)  # index_add_ is 2x faster with int64
+        for b, rows in _chunks(batch, out_h, layout.chunk_rows):
+            grad_chunk = grad_out[b, :, rows.start * out_w : rows.stop * out_w]  # (O, R*Wo)
+            leaves = [
+                offset5[b, :, 0, rows].detach().to(pos_dtype).requires_grad_(need_offset),
+                offset5[b, :, 1, rows].detach().to(pos_dtype).requires_grad_(need_offset),
+                mask[b, :, rows].detach().to(pos_dtype).requires_grad_(need_mask),
+            ]
+            with torch.set_grad_enabled(need_geometry):
+                index, sample_weight = _corners(*leaves, origin_y[:, rows], origin_x, steps, (height, width))
+                sample_weight = sample_weight.to(table.dtype)
+                columns = None
+                if need_weight or need_geometry:
+                    columns = F.embedding_bag(index, table[b], mode="sum", per_sample_weights=sample_weight)
+            if need_weight:
+                grad_kernel.addmm_(grad_chunk, columns.detach().view(-1, taps * channels))
+            if not (need_input or need_geometry):
+                continue
+            grad_columns = torch.mm(grad_chunk.t(), kernel).view(-1, channels)  # (R*Wo*K, C)
+            if need_geometry:
+                # Through embedding_bag's per-sample-weight gradient and the bilinear weights.
+                wanted = [leaf for leaf in leaves if leaf.requires_grad]
+                grads = iter(torch.autograd.grad(columns, wanted, grad_columns))
+                if need_offset:
+                    grad_offset[b, :, 0, rows] = next(grads)
+                    grad_offset[b, :, 1, rows] = next(grads)
+                if need_mask:
+                    grad_mask[b, :, rows] = next(grads)
+            if need_input:
+                # The transpose of the gather. (embedding_bag's own table gradient would be dense and
+                # table-sized per chunk, and sorts its indices: slower.)
+                sample_weight = sample_weight.detach()
+                for corner in range(4):
+                    grad_table[b].index_add_(0, index[:, corner], grad_columns * sample_weight[:, corner, None])
+
+        grad_input = grad_weight = grad_bias = None
+        if need_input:
+            b = _BORDER
+            interior = grad_table.view(batch, height + 2 * b, width + 2 * b, channels)[:, b:-b, b:-b]
+            grad_input = interior.permute(0, 3, 1, 2).contiguous()
+        if need_weight:
+            grad_weight = grad_kernel.view(out_ch, *layout.kernel, channels).permute(0, 3, 1, 2).contiguous()
+        if need_bias and ctx.has_bias:
+            grad_bias = grad_out.sum((0, 2))
+        if need_offset:
+            grad_offset = grad_offset.view(offset.shape)
+        return grad_input, grad_offset, grad_mask, grad_weight, grad_bias, None
+
+
+def modulated_deform_conv2d(
+    input: torch.Tensor,
+    offset: torch.Tensor,
+    mask: torch.Tensor,
+    weight: torch.Tensor,
+    bias: torch.Tensor | None = None,
+    *,
+    stride: int | tuple[int, int] = 1,
+    padding: int | tuple[int, int] = 1,
+    dilation: int | tuple[int, int] = 1,
+    chunk_rows: int | None = None,
+) -> torch.Tensor:
+    """Modulated deformable 2-D convolution (DCNv2), torchvision's ``deform_conv2d`` with a mask.
+
+    Differentiable in input, offset, mask, weight and bias (first order). Runs on any device and
+    floating dtype of the inputs; sample positions are computed in at least float32.
+
+    Args:
+        input: shape `(B, C, H, W)`: features.
+        offset: shape `(B, 2K, Ho, Wo)`: per tap ``k = i * kw + j`` the sample shift in pixels,
+            channel ``2k`` along y (rows) and ``2k + 1`` along x; must be finite.
+        mask: shape `(B, K, Ho, Wo)`: modulation of each tap's sample (a sigmoid output in DCNv2).
+        weight: shape `(O, C, kh, kw)`: kernel, ``K = kh * kw``.
+        bias: shape `(O,)` or None.
+        stride, padding, dilation: as in ``F.conv2d`` (an int or a (y, x) pair).
+        chunk_rows: output rows processed at a time (None: about 8 MB of sampled values per chunk).
+            Bounds the temporaries; the result does not depend on it beyond float rounding.
+
+    Returns:
+        shape `(B, O, Ho, Wo)`, ``Ho = (H + 2 pad - dil (kh - 1) - 1) // stride + 1`` (likewise Wo).
+
+    Raises:
+        ValueError: on mismatched shapes, dtypes or devices, or non-finite offsets.
+
+    >>> x = torch.randn(1, 4, 6, 7)
+    >>> w = torch.randn(5, 4, 3, 3)
+    >>> out = modulated_deform_conv2d(x, torch.zeros(1, 18, 6, 7), torch.ones(1, 9, 6, 7), w)
+    >>> torch.allclose(out, F.conv2d(x, w, padding=1), atol=1e-5)
+    True
+    """
+    stride = _pair(stride, "stride", 1)
+    padding = _pair(padding, "padding", 0)
+    dilation = _pair(dilation, "dilation", 1)
+    check_shapes({"input": (input, "B C H W"), "weight": (weight, "O C kh kw")})
+    height, width = input.shape[-2:]
+    kh, kw = weight.shape[-2:]
+    out_h = (height + 2 * padding[0] - dilation[0] * (kh - 1) - 1) // stride[0] + 1
+    out_w = (width + 2 * padding[1] - dilation[1] * (kw - 1) - 1) // stride[1] + 1
+    if out_h < 1 or out_w < 1:
+        raise ValueError(
+            f"input: spatial size {(height, width)} is too small for a {(kh, kw)} kernel with "
+            f"padding {padding} and dilation {dilation}"
+        )
+    dims = {"K2": 2 * kh * kw, "K": kh * kw, "Ho": out_h, "Wo": out_w}
+    specs = {"offset": (offset, "B K2 Ho Wo"), "mask": (mask, "B K Ho Wo")}
+    if bias is not None:
+        specs["bias"] = (bias, "O")
+    check_shapes(specs | {"input": (input, "B C H W"), "weight": (weight, "O C kh kw")}, dims)
+    tensors = {"input": input, "offset": offset, "mask": mask, "weight": weight}
+    if bias is not None:
+        tensors["bias"] = bias
+    for name, tensor in tensors.items():
+        if not tensor.is_floating_point() or tensor.dtype != input.dtype or tensor.device != input.device:
+            raise ValueError(
+                f"{name}: expected {input.dtype} on {input.device} like input, got {tensor.dtype} on {tensor.device}"
+            )
+    if offset.numel():
+        low, high = torch.aminmax(offset)  # one pass; isfinite() would take four
+        if not bool(torch.isfinite(low) & torch.isfinite(high)):
+            check_finite("offset", offset)
+    if chunk_rows is None:
+        chunk_rows = max(1, _CHUNK_ELEMENTS // (out_w * kh * kw * input.shape[1]))
+    elif not isinstance(chunk_rows, int) or chunk_rows < 1:
+        raise ValueError(f"chunk_rows: expected a positive int or None, got {chunk_rows!r}")
+    layout = _Layout(stride, padding, dilation, (kh, kw), (out_h, out_w), chunk_rows)
+    return _ModulatedDeformConv2d.apply(input, offset, mask, weight, bias, layout)
+
+
+class DeformConv2d(nn.Module):
+    """DCNv2 layer in the official TransMVSNet layout (``weight``, ``bias``, ``conv_offset_mask``).
+
+    ``conv_offset_mask`` (a ``nn.Conv2d`` with the layer's kernel, stride, padding and dilation) predicts
+    ``3 K`` channels: the first ``2K`` are the offsets (interleaved dy, dx per tap), the last ``K`` the
+    mask logits (through a sigmoid). It starts at zero, so the layer starts as a plain convolution with
+    every tap weighted 0.5.
+
+    Args:
+        in_channels: C.
+        out_channels: O.
+        kernel_size, stride, padding, dilation: as in ``nn.Conv2d``.
+        bias: learn a bias `(O,)`.
+        chunk_rows: passed to ``modulated_deform_conv2d``.
+
+    >>> layer = DeformConv2d(8, 4)
+    >>> layer(torch.randn(2, 8, 10, 12)).shape
+    torch.Size([2, 4, 10, 12])
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: int | tuple[int, int] = 3,
+        *,
+        stride: int | tuple[int, int] = 1,
+        padding: int | tuple[int, int] = 1,
+        dilation: int | tuple[int, int] = 1,
+        bias: bool = True,
+        chunk_rows: int | None = None,
+    ) -> None:
+        super().__init__()
+        kh, kw = _pair(kernel_size, "kernel_size", 1)
+        self.stride = _pair(stride, "stride", 1)
+        self.padding = _pair(padding, "padding", 0)
+        self.dilation = _pair(dilation, "dilation", 1)
+        self.chunk_rows = chunk_rows
+        self.weight = nn.Parameter(torch.empty(out_channels, in_channels, kh, kw))
+        self.bias = nn.Parameter(torch.empty(out_channels)) if bias else None
+        self.conv_offset_mask = nn.Conv2d(
+            in_channels,
+            3 * kh * kw,
+            (kh, kw),
+            stride=self.stride,
+            padding=self.padding,
+            dilation=self.dilation,
+            bias=True,
+        )
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        """DCNv2's init: weight ~ U(-1/sqrt(n), 1/sqrt(n)) with n = C kh kw, zero bias and offset/mask conv."""
+        bound = 1.0 / math.sqrt(self.weight[0].numel())
+        nn.init.uniform_(self.weight, -bound, bound)
+        if self.bias is not None:
+            nn.init.zeros_(self.bias)
+        nn.init.zeros_(self.conv_offset_mask.weight)
+        nn.init.zeros_(self.conv_offset_mask.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """`(B, C, H, W)` -> `(B, O, Ho, Wo)`."""
+        offset_mask = self.conv_offset_mask(x)
+        num_offsets = 2 * self.weight.shape[-2] * self.weight.shape[-1]
+        return modulated_deform_conv2d(
+            x,
+            offset_mask[:, :num_offsets],
+            torch.sigmoid(offset_mask[:, num_offsets:]),
+            self.weight,
+            self.bias,
+            stride=self.stride,
+            padding=self.padding,
+            dilation=self.dilation,
+            chunk_rows=self.chunk_rows,
+        )
+
+    def extra_repr(self) -> str:
+        out_ch, in_ch, kh, kw = self.weight.shape
+        return (
+            f"{in_ch}, {out_ch}, kernel_size={(kh, kw)}, stride={self.stride}, padding={self.padding}, "
+            f"dilation={self.dilation}, bias={self.bias is not None}"
+        )

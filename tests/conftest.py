@@ -1,0 +1,82 @@
+"""Shared fixtures: dtypes and a tiny multi-view rig with known cameras."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from geomvs.cameras import MultiViewCameras
+
+
+@pytest.fixture(params=[torch.float32, torch.float64], ids=["float32", "float64"])
+def dtype(request) -> torch.dtype:
+    return request.param
+
+
+def rotation_y(angle: float, dtype: torch.dtype = torch.float64) -> torch.Tensor:
+    """The 3x3 rotation by ``angle`` radians about the y axis."""
+    c, s = math.cos(angle), math.sin(angle)
+    return torch.tensor([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]], dtype=dtype)
+
+
+def cam_from_world(rotation: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
+    """World-to-camera 4x4 of a camera at ``centre`` whose axes are the columns of ``rotation`` (world frame)."""
+    extrinsics = torch.eye(4, dtype=rotation.dtype)
+    extrinsics[:3, :3] = rotation.T
+    extrinsics[:3, 3] = -rotation.T @ centre
+    return extrinsics
+
+
+def make_rig(
+    batch: int = 1,
+    views: int = 3,
+    height: int = 12,
+    width: int = 16,
+    *,
+    dtype: torch.dtype = torch.float64,
+    skew: float = 0.0,
+) -> MultiViewCameras:
+    """A tiny rig looking at a scene ~4 units in front of the reference camera (the world frame).
+
+    View 0 is the identity; view 1 sits 0.5 to the right (pure sideways baseline); view 2 is rotated by 8
+    degrees about y and moved left and forward; further views continue the arc. Each view has its own
+    intrinsics and each batch element a slightly different baseline, so a mixed-up view or batch index shows.
+    """
+    intrinsics, extrinsics = [], []
+    for b in range(batch):
+        per_view_k, per_view_e = [], []
+        for v in range(views):
+            focal = 1.2 * width + 0.7 * v
+            cx, cy = (width - 1) / 2 + 0.3 * v, (height - 1) / 2 - 0.2 * v
+            per_view_k.append(
+                torch.tensor([[focal, skew, cx], [0.0, focal * 1.05, cy], [0.0, 0.0, 1.0]], dtype=torch.float64)
+            )
+            spread = 1.0 + 0.1 * b
+            if v == 0:
+                per_view_e.append(torch.eye(4, dtype=torch.float64))
+            elif v == 1:
+                centre = torch.tensor([0.5 * spread, 0.0, 0.0], dtype=torch.float64)
+                per_view_e.append(cam_from_world(torch.eye(3, dtype=torch.float64), centre))
+            else:
+                angle = math.radians(8.0 * (v - 1)) * (-1) ** v
+                centre = torch.tensor([-0.4 * spread * (v - 1), 0.05 * v, 0.1], dtype=torch.float64)
+                per_view_e.append(cam_from_world(rotation_y(angle), centre))
+        intrinsics.append(torch.stack(per_view_k))
+        extrinsics.append(torch.stack(per_view_e))
+    return MultiViewCameras(
+        torch.stack(intrinsics).to(dtype), torch.stack(extrinsics).to(dtype), height, width
+    )
+
+
+@pytest.fixture
+def rig():
+    """Factory: ``rig(batch=1, views=3, height=12, width=16, dtype=float64, skew=0.0)`` -> MultiViewCameras."""
+    return make_rig
+
+
+@pytest.fixture
+def rng():
+    """A seeded generator, so every test draws the same data whatever runs before it."""
+    return torch.Generator().manual_seed(0)

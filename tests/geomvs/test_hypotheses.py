@@ -1,0 +1,219 @@
+import math
+
+import pytest
+import torch
+from torch.autograd import gradcheck
+
+from geomvs.hypotheses import (
+    cascade_hypotheses,
+    inverse_depth_hypotheses,
+    resize_hypotheses,
+    uniform_hypotheses,
+    upsample_depth,
+)
+
+
+def _tol(dtype):
+    return {"atol": 1e-4, "rtol": 1e-6} if dtype == torch.float32 else {"atol": 1e-10, "rtol": 1e-12}
+
+
+# ------------------------------------------------------------------------------------------- uniform
+
+
+@pytest.mark.parametrize("batch,num_depths", [(1, 2), (2, 5), (3, 48)])
+def test_uniform_closed_form(dtype, batch, num_depths):
+    depth_min = torch.tensor([425.0, 1.0, 0.5][:batch], dtype=dtype)
+    depth_max = torch.tensor([935.0, 2.0, 100.0][:batch], dtype=dtype)
+    hyp = uniform_hypotheses(depth_min, depth_max, num_depths, height=3, width=4)
+    assert hyp.shape == (batch, num_depths, 3, 4) and hyp.dtype == dtype
+    for b in range(batch):
+        lo, hi = float(depth_min[b]), float(depth_max[b])
+        for i in range(num_depths):
+            expected = lo + i * (hi - lo) / (num_depths - 1)
+            assert torch.allclose(hyp[b, i], torch.full((3, 4), expected, dtype=dtype), **_tol(dtype))
+    # Both endpoints are included.
+    torch.testing.assert_close(hyp[:, 0, 0, 0], depth_min, **_tol(dtype))
+    torch.testing.assert_close(hyp[:, -1, 0, 0], depth_max, **_tol(dtype))
+
+
+def test_uniform_official_stage1_values():
+    # The official stage 1 of the reference inputs: 425 .. 931.1488 in 48 samples, float32.
+    depth_min, depth_max = torch.tensor([425.0]), torch.tensor([931.1488037109375])
+    hyp = uniform_hypotheses(depth_min, depth_max, 48, height=1, width=1)[0, :, 0, 0]
+    interval = (depth_max - depth_min) / 47
+    expected = depth_min + torch.arange(48, dtype=torch.float32) * interval
+    assert torch.equal(hyp, expected)
+
+
+def test_uniform_gradcheck():
+    depth_min = torch.tensor([1.0, 2.0], dtype=torch.float64, requires_grad=True)
+    depth_max = torch.tensor([3.0, 5.0], dtype=torch.float64, requires_grad=True)
+    assert gradcheck(lambda a, b: uniform_hypotheses(a, b, 4, height=2, width=2), (depth_min, depth_max))
+
+
+def test_uniform_rejects_bad_input():
+    lo, hi = torch.tensor([1.0]), torch.tensor([2.0])
+    with pytest.raises(ValueError, match="num_depths"):
+        uniform_hypotheses(lo, hi, 1, height=2, width=2)
+    with pytest.raises(ValueError, match="depth_min must be < depth_max"):
+        uniform_hypotheses(hi, lo, 4, height=2, width=2)
+    with pytest.raises(ValueError, match="depth_min must be < depth_max"):
+        uniform_hypotheses(lo, lo, 4, height=2, width=2)
+    with pytest.raises(ValueError, match="depth_max: expected finite"):
+        uniform_hypotheses(lo, torch.tensor([float("inf")]), 4, height=2, width=2)
+    with pytest.raises(ValueError, match="depth_min: expected finite"):
+        uniform_hypotheses(torch.tensor([float("nan")]), hi, 4, height=2, width=2)
+    with pytest.raises(ValueError, match="depth_max: dimension B"):
+        uniform_hypotheses(lo, torch.tensor([2.0, 3.0]), 4, height=2, width=2)
+
+
+# ------------------------------------------------------------------------------------- inverse depth
+
+
+@pytest.mark.parametrize("batch,num_depths", [(1, 2), (2, 7)])
+def test_inverse_depth_evenly_spaced_in_inverse(dtype, batch, num_depths):
+    depth_min = torch.tensor([0.5, 425.0][:batch], dtype=dtype)
+    depth_max = torch.tensor([50.0, 935.0][:batch], dtype=dtype)
+    hyp = inverse_depth_hypotheses(depth_min, depth_max, num_depths, height=2, width=3)
+    assert hyp.shape == (batch, num_depths, 2, 3)
+    assert bool((hyp[:, 1:] > hyp[:, :-1]).all())
+    inverse = 1.0 / hyp[:, :, 0, 0].double()
+    for b in range(batch):
+        step = (1 / float(depth_max[b]) - 1 / float(depth_min[b])) / (num_depths - 1)
+        expected = 1 / float(depth_min[b]) + step * torch.arange(num_depths, dtype=torch.float64)
+        torch.testing.assert_close(inverse[b], expected, atol=1e-6 if dtype == torch.float32 else 1e-12, rtol=1e-5)
+    torch.testing.assert_close(hyp[:, 0, 1, 2], depth_min, **_tol(dtype))
+    torch.testing.assert_close(hyp[:, -1, 1, 2], depth_max, atol=1e-3, rtol=1e-5)
+
+
+def test_inverse_depth_rejects_bad_input():
+    with pytest.raises(ValueError, match="depth_min: inverse-depth sampling needs depth_min > 0"):
+        inverse_depth_hypotheses(torch.tensor([0.0]), torch.tensor([2.0]), 4, height=2, width=2)
+    with pytest.raises(ValueError, match="num_depths"):
+        inverse_depth_hypotheses(torch.tensor([1.0]), torch.tensor([2.0]), 0, height=2, width=2)
+    with pytest.raises(ValueError, match="depth_min must be < depth_max"):
+        inverse_depth_hypotheses(torch.tensor([3.0]), torch.tensor([2.0]), 4, height=2, width=2)
+
+
+# ------------------------------------------------------------------------------------------- cascade
+
+
+def _naive_cascade(depth, num_depths, interval, clamp=None):
+    out = torch.empty(depth.shape[0], num_depths, *depth.shape[1:], dtype=torch.float64)
+    for b in range(depth.shape[0]):
+        step = interval if isinstance(interval, float) else float(interval[b])
+        for y in range(depth.shape[1]):
+            for x in range(depth.shape[2]):
+                centre = float(depth[b, y, x])
+                low, high = centre - num_depths / 2 * step, centre + num_depths / 2 * step
+                if clamp is not None:
+                    low = min(max(low, clamp[0]), clamp[1])
+                    high = min(max(high, clamp[0]), clamp[1])
+                for i in range(num_depths):
+                    out[b, i, y, x] = low + i * (high - low) / (num_depths - 1)
+    return out
+
+
+@pytest.mark.parametrize("batch,num_depths", [(1, 8), (2, 32), (3, 3)])
+def test_cascade_official_semantics(dtype, rng, batch, num_depths):
+    depth = (430.0 + 500.0 * torch.rand(batch, 3, 4, generator=rng, dtype=torch.float64)).to(dtype)
+    hyp = cascade_hypotheses(depth, num_depths, 2.5)
+    assert hyp.shape == (batch, num_depths, 3, 4) and hyp.dtype == dtype
+    torch.testing.assert_close(hyp.double(), _naive_cascade(depth, num_depths, 2.5), **_tol(dtype))
+    # Centred on the previous depth, spanning D * interval, spacing D * interval / (D - 1).
+    torch.testing.assert_close(hyp.mean(1), depth, **_tol(dtype))
+    torch.testing.assert_close(hyp[:, -1] - hyp[:, 0], torch.full_like(depth, num_depths * 2.5), **_tol(dtype))
+    spacing = num_depths * 2.5 / (num_depths - 1)
+    torch.testing.assert_close(hyp.diff(dim=1), torch.full_like(hyp[:, 1:], spacing), **_tol(dtype))
+
+
+def test_cascade_is_not_clamped_by_default():
+    depth = torch.tensor([[[426.0, 930.0]]], dtype=torch.float64)
+    hyp = cascade_hypotheses(depth, 8, 2.0)
+    assert hyp[0, 0, 0, 0] == 426.0 - 8.0 and hyp[0, -1, 0, 1] == 930.0 + 8.0
+
+
+def test_cascade_clamp_option(rng):
+    depth = torch.tensor([[[426.0, 700.0, 934.0]], [[500.0, 500.0, 500.0]]], dtype=torch.float64)
+    hyp = cascade_hypotheses(depth, 8, 2.0, clamp=(425.0, 935.0))
+    torch.testing.assert_close(hyp, _naive_cascade(depth, 8, 2.0, clamp=(425.0, 935.0)))
+    assert bool((hyp >= 425.0).all() and (hyp <= 935.0).all())
+    assert hyp[0, 0, 0, 0] == 425.0 and hyp[0, -1, 0, 0] == 434.0
+    assert hyp[0, 0, 0, 2] == 926.0 and hyp[0, -1, 0, 2] == 935.0
+    torch.testing.assert_close(hyp[0, :, 0, 1], cascade_hypotheses(depth, 8, 2.0)[0, :, 0, 1])
+    # Per-batch bounds as tensors.
+    per_batch = cascade_hypotheses(depth, 8, 2.0, clamp=(torch.tensor([425.0, 499.0]), torch.tensor([935.0, 501.0])))
+    assert bool((per_batch[1] >= 499.0).all() and (per_batch[1] <= 501.0).all())
+
+
+def test_cascade_tensor_interval(rng):
+    depth = 500.0 + torch.rand(2, 3, 3, generator=rng, dtype=torch.float64)
+    interval = torch.tensor([1.0, 4.0], dtype=torch.float64)
+    hyp = cascade_hypotheses(depth, 4, interval)
+    torch.testing.assert_close(hyp, _naive_cascade(depth, 4, interval))
+    # A 0-d tensor (the official code's depth interval) is one interval for the whole batch.
+    torch.testing.assert_close(cascade_hypotheses(depth, 4, torch.tensor(2.0, dtype=torch.float64)),
+                               _naive_cascade(depth, 4, 2.0))
+
+
+def test_cascade_gradcheck(rng):
+    depth = (5.0 + torch.rand(2, 2, 3, generator=rng, dtype=torch.float64)).requires_grad_()
+    interval = torch.tensor([0.1, 0.2], dtype=torch.float64, requires_grad=True)
+    assert gradcheck(lambda d, i: cascade_hypotheses(d, 4, i), (depth, interval))
+
+
+def test_cascade_rejects_bad_input():
+    depth = torch.full((1, 2, 2), 5.0)
+    with pytest.raises(ValueError, match="num_depths"):
+        cascade_hypotheses(depth, 1, 0.1)
+    for bad in (0.0, -1.0, math.inf, math.nan):
+        with pytest.raises(ValueError, match="interval"):
+            cascade_hypotheses(depth, 4, bad)
+    with pytest.raises(ValueError, match="interval: expected positive"):
+        cascade_hypotheses(depth, 4, torch.tensor([0.0]))
+    with pytest.raises(ValueError, match="interval: expected finite"):
+        cascade_hypotheses(depth, 4, torch.tensor([float("inf")]))
+    with pytest.raises(ValueError, match="interval: dimension B"):
+        cascade_hypotheses(depth, 4, torch.tensor([0.1, 0.2]))
+    with pytest.raises(ValueError, match="depth: expected finite"):
+        cascade_hypotheses(torch.tensor([[[float("nan")]]]), 4, 0.1)
+    with pytest.raises(ValueError, match="depth"):
+        cascade_hypotheses(torch.ones(2, 2), 4, 0.1)
+    with pytest.raises(ValueError, match="depth_min must be < depth_max"):
+        cascade_hypotheses(depth, 4, 0.1, clamp=(6.0, 4.0))
+
+
+# --------------------------------------------------------------------------------- resize / upsample
+
+
+@pytest.mark.parametrize("size", [(8, 10), (2, 3), (7, 5)])
+def test_resize_constant_per_depth_is_exact(dtype, size):
+    values = torch.tensor([[425.0, 437.5, 933.25], [1.0, 2.0, 3.0]], dtype=dtype)
+    hyp = values[:, :, None, None].expand(2, 3, 4, 5).contiguous()
+    resized = resize_hypotheses(hyp, *size)
+    assert resized.shape == (2, 3, *size)
+    assert torch.equal(resized, values[:, :, None, None].expand(2, 3, *size))
+
+
+def test_resize_keeps_each_depth_slice_separate(rng):
+    hyp = torch.rand(1, 4, 3, 3, generator=rng, dtype=torch.float64)
+    resized = resize_hypotheses(hyp, 6, 6)
+    for d in range(4):
+        torch.testing.assert_close(resized[:, d], upsample_depth(hyp[:, d], 6, 6))
+
+
+def test_upsample_depth_closed_form():
+    depth = torch.tensor([[[0.0, 1.0], [2.0, 3.0]]], dtype=torch.float64)
+    up = upsample_depth(depth, 4, 4)
+    # align_corners=False: output pixel i reads input coordinate (i + 0.5) / 2 - 0.5, clamped at the border.
+    row = torch.tensor([0.0, 0.25, 0.75, 1.0], dtype=torch.float64)
+    expected = row[None, :] + 2.0 * row[:, None]
+    torch.testing.assert_close(up[0], expected)
+    assert upsample_depth(torch.ones(3, 2, 2), 5, 7).shape == (3, 5, 7)
+
+
+def test_resize_rejects_bad_shapes():
+    with pytest.raises(ValueError, match="hypotheses"):
+        resize_hypotheses(torch.ones(2, 3, 4), 4, 4)
+    with pytest.raises(ValueError, match="depth"):
+        upsample_depth(torch.ones(2, 1, 3, 4), 4, 4)

@@ -1,0 +1,281 @@
+import math
+
+import pytest
+import torch
+from kornia.geometry.depth import DepthWarper
+from torch.autograd import gradcheck
+
+from geomvs.cameras import MultiViewCameras, pixel_transform
+from geomvs.warping import Warped, sampling_grid, warp_features
+
+
+def _naive(features, depths, transform, min_depth=1e-6):
+    """Per-pixel reference: project each pixel by hand, bilinear with zero padding; differentiable."""
+    batch, channels = features.shape[:2]
+    num_depths, height, width = depths.shape[1:]
+    rows = []
+    valid = torch.zeros(batch, num_depths, height, width, dtype=torch.bool)
+    for b in range(batch):
+        for d in range(num_depths):
+            for v in range(height):
+                for u in range(width):
+                    value, ok = _naive_pixel(features[b], depths[b, d, v, u], transform[b], u, v, min_depth)
+                    rows.append(value)
+                    valid[b, d, v, u] = ok
+    out = torch.stack(rows).reshape(batch, num_depths, height, width, channels).permute(0, 4, 1, 2, 3)
+    return out, valid
+
+
+def _naive_pixel(features, depth, transform, u, v, min_depth):
+    channels, src_height, src_width = features.shape
+    point = transform @ torch.stack((u * depth, v * depth, depth, torch.ones_like(depth)))
+    z = point[2]
+    value = torch.zeros(channels, dtype=features.dtype)
+    if z < min_depth:
+        return value, False
+    x, y = point[0] / z, point[1] / z
+    x0, y0 = math.floor(float(x.detach())), math.floor(float(y.detach()))
+    wx, wy = x - x0, y - y0
+    corners = ((0, 0, (1 - wx) * (1 - wy)), (1, 0, wx * (1 - wy)), (0, 1, (1 - wx) * wy), (1, 1, wx * wy))
+    for dx, dy, weight in corners:
+        xi, yi = x0 + dx, y0 + dy
+        if 0 <= xi < src_width and 0 <= yi < src_height:
+            value = value + weight * features[:, yi, xi]
+    inside = bool(0 <= x <= src_width - 1) and bool(0 <= y <= src_height - 1)
+    return value, inside
+
+
+def _random_case(rig, rng, batch=2, num_depths=3, height=4, width=5, src_size=(6, 7), channels=3, low=-1.0, high=4.0):
+    """Random features and hypotheses through the rotated rig view: some points behind, some outside."""
+    cams = rig(batch=batch, height=height, width=width)
+    transform = cams.pixel_transforms()[:, 2]
+    features = torch.randn(batch, channels, *src_size, generator=rng, dtype=torch.float64)
+    depths = low + (high - low) * torch.rand(batch, num_depths, height, width, generator=rng, dtype=torch.float64)
+    return features, depths, transform
+
+
+# ------------------------------------------------------------------------------------- plane (closed form)
+
+
+def _texture(x, y):
+    return torch.stack((torch.sin(3 * x + 1) * torch.cos(2.5 * y), 0.5 * torch.sin(5 * y + 2 * x), torch.cos(x - y)))
+
+
+@pytest.mark.parametrize("batch", [1, 2])
+def test_plane_at_true_depth_reproduces_reference(dtype, batch):
+    height, width, focal, baseline = 48, 64, 60.0, 0.4
+    cx, cy = (width - 1) / 2, (height - 1) / 2
+    intrinsics = torch.tensor([[focal, 0, cx], [0, focal, cy], [0, 0, 1]], dtype=torch.float64)
+    src_from_world = torch.eye(4, dtype=torch.float64)
+    src_from_world[0, 3] = -baseline  # camera centre at (baseline, 0, 0): a sideways baseline
+    plane_depths = [4.0, 3.0][:batch]
+    rows, cols = torch.meshgrid(
+        torch.arange(height, dtype=torch.float64), torch.arange(width, dtype=torch.float64), indexing="ij"
+    )
+    ref_images, src_images = [], []
+    for d0 in plane_depths:
+        x, y = (cols - cx) * d0 / focal, (rows - cy) * d0 / focal
+        ref_images.append(_texture(x, y))
+        # The source pixel (u', v') sees the plane point ((u' - cx) d0 / f + baseline, (v' - cy) d0 / f).
+        src_images.append(_texture(x + baseline, y))
+    ref, src = torch.stack(ref_images).to(dtype), torch.stack(src_images).to(dtype)
+    k = intrinsics.expand(batch, 3, 3).to(dtype)
+    transform = pixel_transform(k, torch.eye(4, dtype=dtype).expand(batch, 4, 4), k,
+                                src_from_world.expand(batch, 4, 4).to(dtype))
+    truth = torch.tensor(plane_depths, dtype=dtype)[:, None, None, None]
+    factors = torch.tensor([1.0, 0.7, 1.5], dtype=dtype)[None, :, None, None]
+    depths = (truth * factors).expand(batch, 3, height, width)
+    warped = warp_features(src, depths, transform)
+    common = warped.valid.all(dim=1, keepdim=True).expand_as(warped.valid)[:, None].expand_as(warped.features)
+    errors = (warped.features - ref[:, :, None]).abs()
+    mean_error = [float(errors[:, :, d][common[:, :, d]].mean()) for d in range(3)]
+    assert float(errors[:, :, 0][common[:, :, 0]].max()) < 0.03
+    assert mean_error[1] > 10 * mean_error[0] and mean_error[2] > 10 * mean_error[0]
+    # The source sits to the right: a disparity of f b / d0 = 6 pixels (d0 = 4) or 8 (d0 = 3) leaves that many
+    # columns on the left without a source, and every other pixel sees the plane.
+    assert not bool(warped.valid[:, 0, :, :6].any()) and bool(warped.valid[:, 0, :, 8:].all())
+
+
+# ------------------------------------------------------------------------------------------ naive loop
+
+
+def test_matches_naive_loop_with_points_behind_and_outside(rig, rng):
+    features, depths, transform = _random_case(rig, rng)
+    warped = warp_features(features, depths, transform)
+    expected, expected_valid = _naive(features, depths, transform)
+    torch.testing.assert_close(warped.features, expected, atol=1e-9, rtol=1e-9)
+    assert torch.equal(warped.valid, expected_valid)
+    rows, cols = torch.meshgrid(torch.arange(4.0), torch.arange(5.0), indexing="ij")
+    rays = torch.stack((cols, rows, torch.ones_like(cols)), dim=-1).double()  # (H, W, 3)
+    z = torch.einsum("bk,hwk->bhw", transform[:, 2, :3], rays)[:, None] * depths + transform[:, 2, 3, None, None, None]
+    behind = z < 1e-6
+    assert behind.any() and (~behind & ~warped.valid).any() and warped.valid.any()
+    assert not warped.valid[behind].any()
+    assert not warped.features.permute(0, 2, 3, 4, 1)[behind].any()
+
+
+def test_backward_matches_naive_loop(rig, rng):
+    features, depths, transform = _random_case(rig, rng, batch=1, num_depths=2, low=0.5, high=4.0)
+    weights = torch.randn(1, 3, 2, 4, 5, generator=rng, dtype=torch.float64)
+    grads = []
+    for fn in (lambda f, d, t: warp_features(f, d, t).features, lambda f, d, t: _naive(f, d, t)[0]):
+        inputs = [x.clone().requires_grad_() for x in (features, depths, transform)]
+        (fn(*inputs) * weights).sum().backward()
+        grads.append([x.grad for x in inputs])
+    for ours, theirs in zip(*grads):
+        torch.testing.assert_close(ours, theirs, atol=1e-8, rtol=1e-8)
+
+
+# ------------------------------------------------------------------------------------------- kornia
+
+
+def test_matches_kornia_depth_warper_on_fronto_parallel_planes(rig, dtype, rng):
+    cams = rig(batch=2, height=12, width=16, dtype=dtype)
+    image = torch.rand(2, 3, 12, 16, generator=rng, dtype=torch.float64).to(dtype)
+    planes = torch.tensor([2.5, 3.5, 5.0], dtype=dtype)
+    depths = planes[None, :, None, None].expand(2, 3, 12, 16)
+    for view in (1, 2):
+        warped = warp_features(image, depths, cams.pixel_transforms()[:, view])
+        # Kornia warps the other way round: the depth lives in its "src" frame (our reference), the image in
+        # its "dst" frame (our source).
+        warper = DepthWarper(cams.pinhole(view), 12, 16)
+        warper.compute_projection_matrix(cams.pinhole(0))
+        for d in range(3):
+            expected = warper(depths[:, d : d + 1], image)
+            tol = {"atol": 1e-5, "rtol": 1e-5} if dtype == torch.float32 else {"atol": 1e-10, "rtol": 1e-10}
+            torch.testing.assert_close(warped.features[:, :, d], expected, **tol)
+
+
+# ---------------------------------------------------------------------------------------- properties
+
+
+def test_identity_transform_returns_the_input(rng, dtype):
+    features = torch.randn(2, 4, 6, 8, generator=rng, dtype=torch.float64).to(dtype)
+    depths = torch.rand(2, 3, 6, 8, generator=rng, dtype=torch.float64).add(0.5).to(dtype)
+    warped = warp_features(features, depths, torch.eye(4, dtype=dtype).expand(2, 4, 4))
+    assert isinstance(warped, Warped)
+    assert warped.valid.all()
+    torch.testing.assert_close(warped.features, features[:, :, None].expand(-1, -1, 3, -1, -1))
+
+
+def test_valid_mask_semantics(rng):
+    features = torch.rand(1, 2, 6, 8, generator=rng, dtype=torch.float64) + 1.0
+    depths = torch.full((1, 1, 6, 8), 2.0, dtype=torch.float64)
+    outside = torch.eye(4, dtype=torch.float64)[None].clone()
+    outside[0, 0, 3] = 100.0  # 50 pixels to the right at depth 2
+    warped = warp_features(features, depths, outside)
+    assert not warped.valid.any() and not warped.features.any()
+    behind = torch.diag(torch.tensor([1.0, 1.0, -1.0, 1.0], dtype=torch.float64))[None]
+    warped = warp_features(features, depths, behind)
+    assert not warped.valid.any() and not warped.features.any()
+    # Half a pixel to the right: the last column reads half zero padding and is invalid, the rest valid.
+    half = torch.eye(4, dtype=torch.float64)[None].clone()
+    half[0, 0, 3] = 1.0
+    warped = warp_features(features, depths, half)
+    assert warped.valid[..., :-1].all() and not warped.valid[..., -1].any()
+    torch.testing.assert_close(warped.features[0, :, 0, :, -1], 0.5 * features[0, :, :, -1])
+
+
+def test_exact_zero_source_depth_reads_zero_with_finite_gradient(rng):
+    features = torch.rand(1, 2, 4, 5, generator=rng, dtype=torch.float64).requires_grad_()
+    depths = torch.rand(1, 3, 4, 5, generator=rng, dtype=torch.float64).add(1.0)
+    depths[0, 1] = 0.0
+    depths.requires_grad_()
+    transform = torch.eye(4, dtype=torch.float64)[None].clone().requires_grad_()
+    warped = warp_features(features, depths, transform)
+    assert not warped.valid[0, 1].any() and not warped.features[0, :, 1].any()
+    warped.features.sum().backward()
+    for tensor in (features, depths, transform):
+        assert torch.isfinite(tensor.grad).all()
+    assert not depths.grad[0, 1].any()
+
+
+@pytest.mark.parametrize("chunk", [1, 2, 5, 7, 100])
+def test_chunked_equals_unchunked(rig, rng, chunk):
+    features, depths, transform = _random_case(rig, rng, num_depths=7, channels=8)
+    whole = warp_features(features, depths, transform)
+    chunked = warp_features(features, depths, transform, depth_chunk=chunk)
+    assert torch.equal(whole.features, chunked.features) and torch.equal(whole.valid, chunked.valid)
+
+
+@pytest.mark.parametrize("batch,num_depths", [(1, 1), (2, 3), (3, 8)])
+def test_cardinality(rig, rng, batch, num_depths):
+    features, depths, transform = _random_case(
+        rig, rng, batch=batch, num_depths=num_depths, height=5, width=6, src_size=(9, 11), channels=2
+    )
+    warped = warp_features(features, depths, transform)
+    assert warped.features.shape == (batch, 2, num_depths, 5, 6)
+    assert warped.valid.shape == (batch, num_depths, 5, 6) and warped.valid.dtype == torch.bool
+    # The output dtype is the features' (a float32 feature map with float64 hypotheses stays float32).
+    single = warp_features(features.float(), depths, transform)
+    assert single.features.dtype == torch.float32
+    torch.testing.assert_close(single.features, warped.features.float(), atol=1e-5, rtol=1e-5)
+
+
+def test_sampling_grid_matches_warp(rig, rng):
+    features, depths, transform = _random_case(rig, rng, num_depths=4)
+    grid, valid = sampling_grid(depths, transform, 6, 7)
+    assert grid.shape == (2, 4 * 4, 5, 2) and valid.shape == (2, 4, 4, 5)
+    assert torch.equal(valid, warp_features(features, depths, transform).valid)
+    # Normalised coordinates: x = -1 at column 0 and +1 at column W - 1 of the source.
+    identity = torch.eye(4, dtype=torch.float64)[None]
+    grid, valid = sampling_grid(torch.ones(1, 1, 6, 7, dtype=torch.float64), identity, 6, 7)
+    assert grid[0, 0, 0].tolist() == [-1.0, -1.0] and grid[0, -1, -1].tolist() == [1.0, 1.0] and valid.all()
+
+
+# ---------------------------------------------------------------------------------------------- gradcheck
+
+
+def test_gradcheck_features_depths_transform(rig, rng):
+    features, depths, transform = _random_case(
+        rig, rng, batch=1, num_depths=2, height=3, width=4, src_size=(4, 5), channels=2, low=1.5, high=4.0
+    )
+    inputs = tuple(x.clone().requires_grad_() for x in (features, depths, transform))
+    assert gradcheck(lambda f, d, t: warp_features(f, d, t).features, inputs)
+    assert gradcheck(lambda f, d, t: warp_features(f, d, t, depth_chunk=1).features, inputs)
+
+
+def test_gradcheck_through_pixel_transform_wrt_extrinsics(rig, rng):
+    cams = rig(batch=1, height=3, width=4)
+    features = torch.randn(1, 2, 3, 4, generator=rng, dtype=torch.float64)
+    depths = 2.0 + 2.0 * torch.rand(1, 2, 3, 4, generator=rng, dtype=torch.float64)
+    ref_k, ref_e, src_k = cams.intrinsics[:, 0], cams.extrinsics[:, 0], cams.intrinsics[:, 2]
+    src_e = cams.extrinsics[:, 2].clone().requires_grad_()
+    ref_e_grad = ref_e.clone().requires_grad_()
+
+    def warp(ref_extrinsics, src_extrinsics):
+        return warp_features(features, depths, pixel_transform(ref_k, ref_extrinsics, src_k, src_extrinsics)).features
+
+    assert gradcheck(warp, (ref_e_grad, src_e))
+
+
+# ----------------------------------------------------------------------------------------------- errors
+
+
+def test_rejects_bad_input():
+    features, depths, transform = torch.rand(2, 3, 4, 5), torch.ones(2, 2, 4, 5), torch.eye(4).expand(2, 4, 4)
+    with pytest.raises(ValueError, match="depths"):
+        warp_features(features, depths[:, 0], transform)
+    with pytest.raises(ValueError, match="depths: dimension B is 1 but src_features has B=2"):
+        warp_features(features, depths[:1], transform)
+    with pytest.raises(ValueError, match="src_pix_from_ref_pix"):
+        warp_features(features, depths, transform[:, :3])
+    with pytest.raises(ValueError, match="src_pix_from_ref_pix: dimension B"):
+        warp_features(features, depths, transform[:1])
+    with pytest.raises(ValueError, match="src_features"):
+        warp_features(features[0], depths, transform)
+    with pytest.raises(ValueError, match="depth_chunk"):
+        warp_features(features, depths, transform, depth_chunk=0)
+    with pytest.raises(ValueError, match="depths"):
+        sampling_grid(depths[0], transform, 4, 5)
+
+
+def test_official_layout_cameras_warp_like_pixel_transform(rig, rng):
+    cams = rig(batch=1, views=2, height=6, width=8)
+    back = MultiViewCameras.from_proj_matrices(cams.proj_matrices(), 6, 8)
+    features = torch.rand(1, 2, 6, 8, generator=rng, dtype=torch.float64)
+    depths = torch.full((1, 2, 6, 8), 3.0, dtype=torch.float64)
+    assert torch.equal(
+        warp_features(features, depths, back.pixel_transforms()[:, 1]).features,
+        warp_features(features, depths, cams.pixel_transforms()[:, 1]).features,
+    )
