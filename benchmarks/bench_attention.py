@@ -141,7 +141,13 @@ def record(results: list, measurements: list, case: dict, measured) -> None:
     times = torch.tensor(measurement.times, dtype=torch.float64)
     q25, q75 = times.quantile(torch.tensor([0.25, 0.75], dtype=torch.float64)).tolist()
     row = dict(case)
-    row.update(median_ms=measurement.median * 1e3, iqr_ms=(q75 - q25) * 1e3, repeats=len(times), peak_mib=peak)
+    row.update(
+        median_ms=measurement.median * 1e3,
+        iqr_ms=(q75 - q25) * 1e3,
+        min_ms=float(times.min()) * 1e3,
+        repeats=len(times),
+        peak_mib=peak,
+    )
     results.append(row)
     measurements.append(measurement)
 
@@ -196,8 +202,9 @@ def bench_fmt(results: list, args, views: int, height: int, width: int) -> None:
         cases[f"fmt_with_pathway[{impl}]"] = (lambda m: lambda: m(stage1, stage2, stage3))(model)
     label = f"FMT, V={views}, {height}x{width} tokens"
     with torch.inference_mode():
+        # about a second a call: fewer rounds
         measured = measure(
-            cases, threads=args.threads, rounds=args.rounds, min_run_time=args.min_run_time, label=label,
+            cases, threads=args.threads, rounds=min(args.rounds, 3), min_run_time=args.min_run_time, label=label,
             sub_label="batch 1",
         )
     for name, m in measured.items():
@@ -214,8 +221,8 @@ def _median(results, **match) -> float | None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--rounds", type=int, default=3, help="interleaved measurement rounds per case")
-    parser.add_argument("--min-run-time", type=float, default=0.5, help="seconds per blocked measurement")
+    parser.add_argument("--rounds", type=int, default=5, help="interleaved measurement rounds per case")
+    parser.add_argument("--min-run-time", type=float, default=0.2, help="seconds per blocked measurement")
     parser.add_argument("--tokens", type=int, default=20480)
     parser.add_argument("--small-tokens", type=int, default=2048, help="where the dense formulation also runs")
     parser.add_argument("--quick", action="store_true", help="skip softmax at the full token count")
@@ -254,17 +261,24 @@ def main() -> None:
         print(f"  {name:55s} {value:8.2f}x")
     for row in skipped:
         print(f"  skipped {row['impl']} at {row['tokens']} tokens, batch {row['batch']}: {row['reason']}")
+    load_end = os.getloadavg()
+    contended = max(load_start[0], load_end[0]) > 0.5 * (os.cpu_count() or 1)
+    if contended:
+        print(f"\nwarning: the machine was busy (load average {load_start[0]:.1f} -> {load_end[0]:.1f} on "
+              f"{os.cpu_count()} CPUs); times are inflated and noisy")
 
     record_json = {
         "benchmark": "attention",
         "machine": machine_info(args.threads),
         "torch": torch.__version__,
         "threads": args.threads,
-        "load_average": {"start": load_start, "end": os.getloadavg()},
+        "load_average": {"start": load_start, "end": load_end},
+        "contended": contended,
         "wall_s": time.time() - started,
         "method": (
-            "torch.utils.benchmark blocked_autorange in interleaved rounds, merged; inference mode, float32, "
-            "warm-up first; peak_mib = rise of VmHWM during one call above the resident inputs"
+            "torch.utils.benchmark blocked_autorange in interleaved rounds, merged (median, IQR, min over all "
+            "repeats); inference mode, float32, warm-up first; peak_mib = rise of VmHWM during one call "
+            "above the resident inputs"
         ),
         "sizes": {"d_model": HEADS * HEAD_DIM, "heads": HEADS, "head_dim": HEAD_DIM, "tokens": args.tokens,
                   "small_tokens": args.small_tokens},

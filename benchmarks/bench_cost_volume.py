@@ -24,7 +24,6 @@ import json
 import math
 import os
 import platform
-import resource
 import statistics
 import subprocess
 import sys
@@ -37,8 +36,10 @@ from torch.profiler import ProfilerActivity, profile
 import geomvs
 
 VIEWS = 5
+# Chunks of 10.5 MB and 21 MB of warped features: below glibc's largest mmap threshold (32 MB), so each chunk
+# reuses heap pages instead of faulting in fresh ones; a 42 MB chunk (C=32, D=16 at 128x160) ran 2x slower.
 FULL_CONFIGS = [
-    {"B": 1, "C": 8, "D": 8, "H": 512, "W": 640, "depth_chunk": 2},
+    {"B": 1, "C": 8, "D": 8, "H": 512, "W": 640, "depth_chunk": 1},
     {"B": 1, "C": 32, "D": 48, "H": 128, "W": 160, "depth_chunk": 8},
 ]
 QUICK_CONFIGS = [
@@ -49,9 +50,11 @@ MEMORY_METHOD = (
     "Each variant runs once in a fresh Python process after its inputs are built. "
     "'allocator_peak_bytes': the highest running sum of the CPU allocations and frees that "
     "torch.profiler(profile_memory=True) records during the call (what torch's allocator held above the "
-    "inputs; deterministic). 'rss_peak_delta_bytes': ru_maxrss after the call minus the resident set size "
-    "(/proc/self/statm) just before it, i.e. what the operating system saw, allocator slack included; "
-    "measured on a first call, before the profiled one."
+    "inputs; deterministic). 'rss_peak_delta_bytes': the kernel's peak resident set size during the call "
+    "(VmHWM of /proc/self/status, reset through /proc/self/clear_refs just before it; ru_maxrss is not used "
+    "because it survives exec and starts at the parent's peak) minus the RSS just before it, i.e. what the "
+    "operating system saw, allocator slack included; measured on the first full-size call (after a warm-up on "
+    "tiny inputs), before the profiled one."
 )
 
 
@@ -127,8 +130,26 @@ VARIANTS = {"fused": fused, "materialised": materialised}
 
 
 def _rss_bytes() -> int:
+    """Resident set size now."""
     with open("/proc/self/statm") as statm:
         return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+def _reset_peak_rss() -> None:
+    """Reset the kernel's peak-RSS mark (VmHWM) to the current RSS (Linux >= 4.0).
+
+    Needed because ru_maxrss survives exec: a fresh subprocess starts with its parent's peak.
+    """
+    with open("/proc/self/clear_refs", "w") as clear_refs:
+        clear_refs.write("5")
+
+
+def _peak_rss_bytes() -> int:
+    with open("/proc/self/status") as status:
+        for line in status:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) * 1024
+    raise RuntimeError("no VmHWM in /proc/self/status")
 
 
 def allocator_peak(fn) -> int:
@@ -153,18 +174,19 @@ def child(variant: str, config: dict, threads: int) -> None:
     inputs = make_inputs(config)
     fn = VARIANTS[variant]
     with torch.no_grad():
+        # A first call on tiny inputs pays the one-off costs (thread pool, lazy initialisation) outside the peak.
+        fn(make_inputs({**config, "H": 16, "W": 20}))
+        _reset_peak_rss()
         before = _rss_bytes()
-        max_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
         fn(inputs)
-        max_after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+        rss_peak = _peak_rss_bytes()
         peak = allocator_peak(lambda: fn(inputs))
     print(
         json.dumps(
             {
                 "allocator_peak_bytes": peak,
-                "rss_peak_delta_bytes": max(0, max_after - before),
+                "rss_peak_delta_bytes": max(0, rss_peak - before),
                 "rss_before_bytes": before,
-                "max_rss_before_bytes": max_before,
             }
         )
     )
@@ -263,6 +285,7 @@ def main() -> None:
         "python": platform.python_version(),
         "torch": torch.__version__,
         "threads": args.threads,
+        "env": {name: os.environ.get(name) for name in ("OMP_NUM_THREADS", "THP_MEM_ALLOC_ENABLE")},
         "timing": (
             f"{repeats} runs per variant after one warm-up call, the variants round-robin; wall-clock median "
             "(IQR) by time.perf_counter, process CPU time by time.process_time"
@@ -290,7 +313,8 @@ def main() -> None:
             stats, mem = result["time"][variant], result["memory"][variant]
             print(
                 f"{name:>22} | {variant:>12} | {stats['median_s'] * 1e3:10.2f} | {stats['iqr_s'] * 1e3:8.2f} | "
-                f"{stats['cpu_median_s'] * 1e3:8.2f} | {mem['allocator_peak_bytes'] / 2**20:13.1f} | {mem['rss_peak_delta_bytes'] / 2**20:11.1f}"
+                f"{stats['cpu_median_s'] * 1e3:8.2f} | {mem['allocator_peak_bytes'] / 2**20:13.1f} | "
+                f"{mem['rss_peak_delta_bytes'] / 2**20:11.1f}"
             )
         ratios = result["ratios"]
         print(

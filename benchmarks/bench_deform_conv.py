@@ -9,7 +9,7 @@ stages of a 512x640 image), against:
   the mask, then the GEMM (written here, as the alternative to beat);
 - ``ours, 1 chunk``: ``modulated_deform_conv2d`` with every output row in one chunk (no memory bound).
 
-It also times the 45 DCN calls of a V = 5, 512x640 TransMVSNet forward (3 per stage per view, the last
+It also times (median of 5 runs) the 45 DCN calls of a V = 5, 512x640 TransMVSNet forward (3 per stage per view, the last
 of each stage with 32 / 16 / 8 output channels), to compare with the official torchvision CPU kernel,
 which takes about 33 s for them on the 2-core development machine (quoted, not measured here: torchvision
 is no dependency). Forward + backward is timed for ``ours`` and ``conv2d``.
@@ -17,7 +17,7 @@ is no dependency). Forward + backward is timed for ``ours`` and ``conv2d``.
 Times are medians over ``torch.utils.benchmark`` blocks after warm-up; the peak memory is the increase of
 the peak RSS of a fresh subprocess during one call. Writes ``benchmarks/results/deform_conv.json``::
 
-    python benchmarks/bench_deform_conv.py            # about 3-4 minutes on 2 cores
+    python benchmarks/bench_deform_conv.py            # about 2 minutes on 2 idle cores
     python benchmarks/bench_deform_conv.py --quick    # smaller sizes, no subprocess memory runs
 """
 
@@ -27,7 +27,6 @@ import argparse
 import json
 import os
 import platform
-import resource
 import subprocess
 import sys
 import time
@@ -101,27 +100,43 @@ def make_call(method, inputs):
 
 
 def measure(fn, threads, min_run_time, warmup=2):
+    """Median over torch.utils.benchmark blocks after warm-up."""
     for _ in range(warmup):
         fn()
     timer = benchmark.Timer(stmt="fn()", globals={"fn": fn}, num_threads=threads)
     m = timer.blocked_autorange(min_run_time=min_run_time)
-    return {"median_s": m.median, "iqr_s": m.iqr, "blocks": len(m.times)}
+    return {"median_s": m.median, "iqr_s": m.iqr, "min_s": min(m.times), "blocks": len(m.times)}
+
+
+def measure_repeats(fn, threads, repeats):
+    """Median of single runs (for statements of seconds), after one warm-up run."""
+    fn()
+    timer = benchmark.Timer(stmt="fn()", globals={"fn": fn}, num_threads=threads)
+    times = sorted(timer.timeit(number=1).mean for _ in range(repeats))
+    return {"median_s": times[len(times) // 2], "min_s": times[0], "max_s": times[-1], "repeats": repeats}
 
 
 def peak_rss_delta_mb(method, height, width, threads):
-    """Run one call in a fresh interpreter; the increase of its peak RSS (MB)."""
+    """Run one call in a fresh interpreter; its peak RSS above the RSS before the call (MB, Linux)."""
     cmd = [sys.executable, __file__, "--_peak", method, str(height), str(width), "--threads", str(threads)]
     done = subprocess.run(cmd, capture_output=True, text=True, check=True)
     return json.loads(done.stdout.strip().splitlines()[-1])["peak_rss_delta_mb"]
 
 
+def _rss_kib(field):
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) for line in f if line.startswith(field + ":"))
+
+
 def _peak_child(method, height, width):
     with torch.no_grad():
         fn = make_call(method, make_inputs(height, width))
-        before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")  # reset the peak RSS (VmHWM) to the current RSS
+        before = _rss_kib("VmRSS")
         fn()
-        after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    print(json.dumps({"peak_rss_delta_mb": (after - before) / 1024}))  # ru_maxrss is in KiB on Linux
+        after = _rss_kib("VmHWM")
+    print(json.dumps({"peak_rss_delta_mb": (after - before) / 1024}))
 
 
 def stage_calls(method, views=5):
@@ -147,13 +162,16 @@ def machine():
         "python": platform.python_version(),
         "torch": torch.__version__,
         "load_average_1_5_15": list(os.getloadavg()),
+        # Allocator settings change the page-fault share of fresh large tensors (see the report).
+        "env": {k: os.environ[k] for k in ("THP_MEM_ALLOC_ENABLE", "LD_PRELOAD", "OMP_NUM_THREADS") if k in os.environ},
     }
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--min-run-time", type=float, default=2.0, help="seconds per measurement")
+    parser.add_argument("--min-run-time", type=float, default=1.0, help="seconds per measurement")
+    parser.add_argument("--repeats", type=int, default=5, help="runs of the 45-call sequence")
     parser.add_argument("--quick", action="store_true", help="two small sizes, no memory or 45-call runs")
     parser.add_argument("--output", type=Path, default=RESULTS)
     parser.add_argument("--_peak", nargs=3, help=argparse.SUPPRESS)
@@ -192,13 +210,12 @@ def main():
             row = {"method": method, "size": [height, width]}
             record["forward_backward"].append(row | measure(fn, args.threads, args.min_run_time, warmup=1))
     if not args.quick:
-        totals = {}
         with torch.no_grad():
-            for method in ("ours", "grid_sample", "conv2d"):
-                totals[method] = measure(stage_calls(method), args.threads, 3 * args.min_run_time, warmup=1)
+            totals = {method: measure_repeats(stage_calls(method), args.threads, args.repeats)
+                      for method in ("ours", "conv2d")}
         record["transmvsnet_45_calls_v5_512x640"] = {
             "official_torchvision_quoted_s": OFFICIAL_45_CALLS_S,
-            **{f"{method}_median_s": value["median_s"] for method, value in totals.items()},
+            **{method: value for method, value in totals.items()},
             "speedup_vs_official": OFFICIAL_45_CALLS_S / totals["ours"]["median_s"],
         }
     record["load_average_after"] = list(os.getloadavg())
@@ -225,10 +242,10 @@ def print_table(record):
         print(f"{row['method']:<16}{size[0]:>5}x{size[1]:<4}{row['median_s'] * 1e3:>12.1f}{row['iqr_s'] * 1e3:>10.1f}")
     total = record.get("transmvsnet_45_calls_v5_512x640")
     if total:
-        print(f"\n45 DCN calls of a V=5 512x640 forward: ours {total['ours_median_s']:.2f} s, "
-              f"grid_sample {total['grid_sample_median_s']:.2f} s, conv2d floor {total['conv2d_median_s']:.2f} s, "
-              f"official torchvision ~{total['official_torchvision_quoted_s']:.0f} s "
-              f"(x{total['speedup_vs_official']:.1f})")
+        ours, conv = total["ours"], total["conv2d"]
+        print(f"\n45 DCN calls of a V=5 512x640 forward (median of {ours['repeats']}): ours {ours['median_s']:.2f} s "
+              f"(min {ours['min_s']:.2f}), the same 45 F.conv2d {conv['median_s']:.2f} s; official torchvision "
+              f"~{total['official_torchvision_quoted_s']:.0f} s (quoted) -> x{total['speedup_vs_official']:.1f}")
     print(f"load average before / after: {record['machine']['load_average_1_5_15']} / {record['load_average_after']}")
 
 

@@ -16,7 +16,8 @@
 
 (b) ``streamed_49x512x640``: geometric and dynamic fusion of 49 views at 512x640, 10 source views each (the
     nearest camera centres), streamed from PFM files through :func:`geomvs.fusion.fuse_views` in a fresh
-    subprocess, which reports its wall time and its peak resident memory above what it held after imports.
+    subprocess, which reports its wall time and its peak resident memory above what it held when fusion
+    started (the fused cloud itself, which grows with the scene, is part of it and reported apart).
 
 Depth "estimates" are exact synthetic depth (geomvs.synthetic) with 0.3 % multiplicative noise and 10 %
 outliers, which the confidence maps mark low, so about half the pixels survive as in the official runs.
@@ -31,7 +32,6 @@ import argparse
 import json
 import os
 import platform
-import resource
 import statistics
 import subprocess
 import sys
@@ -112,7 +112,9 @@ def numpy_official_dynamic(
             top_sum = 0
             reprojected = []
             for src in srcs:
-                d_back, x_back, y_back = _reproject_numpy(d_ref, k_ref, e_ref, depths[src], intrinsics[src], extrinsics[src])
+                d_back, x_back, y_back = _reproject_numpy(
+                    d_ref, k_ref, e_ref, depths[src], intrinsics[src], extrinsics[src]
+                )
                 dist = np.sqrt((x_back - x_ref) ** 2 + (y_back - y_ref) ** 2)
                 rel = np.abs(d_back - d_ref) / d_ref
                 masks = [np.logical_and(dist < i / 4, rel < i / 1300) for i in range(2, 11)]
@@ -197,8 +199,16 @@ def bench_dynamic(num_views: int, height: int, width: int, repeats: int, workdir
 
     def ours():
         cloud = fuse_depth_maps(
-            depths, confidences, images, intrinsics, extrinsics, pairs, method="dynamic", conf_threshold=0.3,
-            min_views=3, progress=False,
+            depths,
+            confidences,
+            images,
+            intrinsics,
+            extrinsics,
+            pairs,
+            method="dynamic",
+            conf_threshold=0.3,
+            min_views=3,
+            progress=False,
         )
         write_ply(workdir / "geomvs.ply", cloud.points, cloud.colors)
         counts["geomvs"] = counts["geomvs_1_thread"] = len(cloud.points)
@@ -216,20 +226,25 @@ def bench_dynamic(num_views: int, height: int, width: int, repeats: int, workdir
 
     timings = measure({"geomvs": ours, "geomvs_1_thread": ours_one_thread, "numpy_official": official}, repeats)
     ours_points = np.asarray(read_ply_points(workdir / "geomvs.ply"))
-    theirs = np.fromfile(workdir / "official.ply", offset=len(_header(workdir / "official.ply")), dtype=np.dtype(
-        [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")]
-    ))
+    theirs = np.fromfile(
+        workdir / "official.ply",
+        offset=len(_header(workdir / "official.ply")),
+        dtype=np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")]),
+    )
     return {
         "config": {"views": num_views, "src_views": num_views - 1, "H": height, "W": width, "method": "dynamic"},
         "points": counts,
         "point_count_ratio": counts["geomvs"] / max(counts["numpy_official"], 1),
         "same_bounding_box_mm": float(
-            np.abs(np.percentile(ours_points, [1, 99], axis=0) - np.percentile(
-                np.stack([theirs["x"], theirs["y"], theirs["z"]], 1), [1, 99], axis=0)).max()
+            np.abs(
+                np.percentile(ours_points, [1, 99], axis=0)
+                - np.percentile(np.stack([theirs["x"], theirs["y"], theirs["z"]], 1), [1, 99], axis=0)
+            ).max()
         ),
         "variants": timings,
         "numpy_official_phases_median_s": {name: statistics.median(v) for name, v in phases.items()},
         "speedup_median": timings["numpy_official"]["median_s"] / timings["geomvs"]["median_s"],
+        "speedup_median_1_thread": timings["numpy_official"]["median_s"] / timings["geomvs_1_thread"]["median_s"],
     }
 
 
@@ -244,13 +259,24 @@ def read_ply_points(path: Path) -> np.ndarray:
     return rows["p"]
 
 
-def _stream_child(folder: str, num_views: int, method: str, threads: int) -> None:
-    """Subprocess entry: fuse the views stored under ``folder`` and print time and peak memory as JSON."""
+def _memory_mb(field: str) -> float:
+    """A ``/proc/self/status`` memory field (``VmRSS``, ``VmHWM``) in MB."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1]) / 1024
+    raise KeyError(field)
+
+
+def _stream_child(folder: str, method: str, threads: int) -> None:
+    """Subprocess entry: fuse the views stored under ``folder``; print time and peak memory as JSON.
+
+    The peak is the resident high-water mark, reset after the imports (``/proc/self/clear_refs``), minus the
+    resident size then; ``getrusage`` would report the parent's peak, which survives ``exec``.
+    """
     torch.set_num_threads(threads)
     root = Path(folder)
     cams = np.load(root / "cameras.npz")
     pairs = json.loads((root / "pairs.json").read_text())
-    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 
     def load_view(i: int) -> FusionView:
         return FusionView(
@@ -261,12 +287,23 @@ def _stream_child(folder: str, num_views: int, method: str, threads: int) -> Non
             torch.from_numpy(read_pfm(root / f"{i:08d}_conf.pfm")),
         )
 
+    Path("/proc/self/clear_refs").write_text("5")
+    base = _memory_mb("VmRSS")
     start = time.perf_counter()
     cloud = fuse_views(load_view, pairs, method=method, conf_threshold=0.3, min_views=3, progress=False)
     write_ply(root / f"fused_{method}.ply", cloud.points, cloud.colors)
     seconds = time.perf_counter() - start
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    print(json.dumps({"seconds": seconds, "points": len(cloud.points), "peak_rss_above_imports_mb": (peak - base) / 1024}))
+    cloud_mb = (cloud.points.nbytes + cloud.colors.nbytes + cloud.view_index.nbytes) / 2**20
+    print(
+        json.dumps(
+            {
+                "seconds": seconds,
+                "points": len(cloud.points),
+                "peak_rss_above_start_mb": _memory_mb("VmHWM") - base,
+                "fused_cloud_mb": cloud_mb,
+            }
+        )
+    )
 
 
 def bench_streamed(num_views: int, height: int, width: int, num_src: int, threads: int, workdir: Path) -> dict:
@@ -280,7 +317,9 @@ def bench_streamed(num_views: int, height: int, width: int, num_src: int, thread
         write_pfm(folder / f"{i:08d}_depth.pfm", depths[i].numpy())
         write_pfm(folder / f"{i:08d}_conf.pfm", confidences[i].numpy())
         np.save(folder / f"{i:08d}_image.npy", images[i].numpy())
-    np.savez(folder / "cameras.npz", intrinsics=rig.intrinsics.float().numpy(), extrinsics=rig.extrinsics.float().numpy())
+    np.savez(
+        folder / "cameras.npz", intrinsics=rig.intrinsics.float().numpy(), extrinsics=rig.extrinsics.float().numpy()
+    )
     pairs = nearest_pairs(rig.extrinsics, num_src)
     (folder / "pairs.json").write_text(json.dumps(pairs))
     in_memory_mb = (depths.numel() * 4 * 2 + images.numel()) / 2**20
@@ -289,8 +328,10 @@ def bench_streamed(num_views: int, height: int, width: int, num_src: int, thread
         "all_views_in_memory_mb": in_memory_mb,
     }
     for method in ("geometric", "dynamic"):
-        code = f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); import bench_fusion as b; " \
-               f"b._stream_child({str(folder)!r}, {num_views}, {method!r}, {threads})"
+        code = (
+            f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); import bench_fusion as b; "
+            f"b._stream_child({str(folder)!r}, {method!r}, {threads})"
+        )
         result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
         out[method] = json.loads(result.stdout.strip().splitlines()[-1])
     return out
@@ -341,17 +382,27 @@ def main() -> None:
     print(f"\n(a) dynamic fusion, {cfg['views']} views {cfg['H']}x{cfg['W']}, {cfg['src_views']} sources, PLY included")
     print(f"{'variant':<16}{'median s':>10}{'IQR s':>9}{'min s':>9}{'cpu s':>9}{'points':>10}")
     for name, t in dynamic["variants"].items():
-        print(f"{name:<16}{t['median_s']:>10.3f}{t['iqr_s']:>9.3f}{t['min_s']:>9.3f}{t['cpu_median_s']:>9.3f}"
-              f"{dynamic['points'][name]:>10d}")
-    print(f"speed-up (median): {dynamic['speedup_median']:.1f}x; numpy_official phases (median s): "
-          + ", ".join(f"{k} {v:.3f}" for k, v in dynamic["numpy_official_phases_median_s"].items()))
+        print(
+            f"{name:<16}{t['median_s']:>10.3f}{t['iqr_s']:>9.3f}{t['min_s']:>9.3f}{t['cpu_median_s']:>9.3f}"
+            f"{dynamic['points'][name]:>10d}"
+        )
+    print(
+        f"speed-up (median): {dynamic['speedup_median']:.1f}x, 1 thread {dynamic['speedup_median_1_thread']:.1f}x; "
+        "numpy_official phases (median s): "
+        + ", ".join(f"{k} {v:.3f}" for k, v in dynamic["numpy_official_phases_median_s"].items())
+    )
     cfg = streamed["config"]
-    print(f"\n(b) streamed fusion from PFM files, {cfg['views']} views {cfg['H']}x{cfg['W']}, {cfg['src_views']} sources"
-          f" (all views in memory would be {streamed['all_views_in_memory_mb']:.0f} MB)")
-    print(f"{'method':<16}{'seconds':>10}{'points':>10}{'peak MB':>10}")
+    print(
+        f"\n(b) streamed fusion from PFM files, {cfg['views']} views {cfg['H']}x{cfg['W']}, {cfg['src_views']} sources"
+        f" (all views in memory would be {streamed['all_views_in_memory_mb']:.0f} MB)"
+    )
+    print(f"{'method':<16}{'seconds':>10}{'points':>10}{'peak MB':>10}{'cloud MB':>10}")
     for method in ("geometric", "dynamic"):
         r = streamed[method]
-        print(f"{method:<16}{r['seconds']:>10.2f}{r['points']:>10d}{r['peak_rss_above_imports_mb']:>10.0f}")
+        print(
+            f"{method:<16}{r['seconds']:>10.2f}{r['points']:>10d}{r['peak_rss_above_start_mb']:>10.0f}"
+            f"{r['fused_cloud_mb']:>10.0f}"
+        )
 
 
 if __name__ == "__main__":

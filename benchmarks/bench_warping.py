@@ -232,6 +232,7 @@ def main() -> None:
         "torch": torch.__version__,
         "kornia": kornia.__version__,
         "threads": args.threads,
+        "env": {name: os.environ.get(name) for name in ("OMP_NUM_THREADS", "THP_MEM_ALLOC_ENABLE")},
         "timing": (
             f"{repeats} runs per variant after one warm-up call, the variants round-robin; wall-clock median "
             "(IQR) by time.perf_counter, process CPU time by time.process_time"

@@ -126,7 +126,9 @@ def _check_inputs(
             f"ref_depth, src_depths: expected one floating dtype, got {ref_depth.dtype} and {src_depths.dtype}"
         )
     if dims["Hs"] < 2 or dims["Ws"] < 2:
-        raise ValueError(f"src_depths: expected source maps of at least 2x2 pixels, got shape {tuple(src_depths.shape)}")
+        raise ValueError(
+            f"src_depths: expected source maps of at least 2x2 pixels, got shape {tuple(src_depths.shape)}"
+        )
     for name, tensor in (
         ("ref_depth", ref_depth),
         ("src_depths", src_depths),
@@ -221,7 +223,9 @@ def _round_trip(
     return _RoundTrip(grid, sampled, back, valid)
 
 
-def _errors(trip: _RoundTrip, ref_depth: torch.Tensor, *, depth_scale: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+def _errors(
+    trip: _RoundTrip, ref_depth: torch.Tensor, *, depth_scale: float = 1.0
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Reprojection distance and ``depth_scale`` times the relative depth difference, ``(B, S, N)`` each.
 
     Never NaN: where the round trip is invalid the values are finite garbage or inf.
@@ -421,6 +425,10 @@ def dynamic_consistency(
     ``|d' - d| / d < i / 1300``. With ``S`` source views a pixel is kept when at least ``thres_view``
     views pass level 10, or when, for some ``i`` in ``2 .. min(S, 10)``, at least ``i`` views pass
     level ``i``. Its depth (and point) is the mean over the reference and the views passing level 10.
+    The official script stops at ``i = S`` too and would fail for ``S > 10``; here levels stop at 10.
+
+    Each view's lowest passed level is computed once, as ``floor(max(4 dist, 1300 rel)) + 1``, which
+    agrees with the threshold comparisons except within rounding of a threshold.
 
     Args:
         ref_depth: shape `(B, H, W)`.

@@ -103,10 +103,10 @@ def aggregate_views(similarities: torch.Tensor, weights: torch.Tensor | None = N
     Returns:
         shape `(B, D, H, W)`.
     """
-    dims = check_shapes({"similarities": (similarities, "B S D H W")})
     if weights is None:
+        check_shapes({"similarities": (similarities, "B S D H W")})
         return similarities.mean(1)
-    check_shapes({"weights": (weights, "B S H W")}, {k: dims[k] for k in ("B", "S", "H", "W")})
+    check_shapes({"similarities": (similarities, "B S D H W"), "weights": (weights, "B S H W")})
     return (similarities * weights[:, :, None]).sum(1) / (eps + weights.sum(1)[:, None])
 
 
@@ -154,18 +154,17 @@ def correlation_volume(
     Returns:
         :class:`CostVolume` with volume `(B, D, H, W)` and view_weights `(B, S, H, W)`.
     """
-    dims = check_shapes(
-        {
-            "ref_features": (ref_features, "B C H W"),
-            "src_features": (src_features, "B S C Hs Ws"),
-            "hypotheses": (hypotheses, "B D H W"),
-            "src_pix_from_ref_pix": (src_pix_from_ref_pix, "B S 4 4"),
-        }
-    )
-    batch, views, height, width = dims["B"], dims["S"], dims["H"], dims["W"]
+    specs = {
+        "ref_features": (ref_features, "B C H W"),
+        "src_features": (src_features, "B S C Hs Ws"),
+        "hypotheses": (hypotheses, "B D H W"),
+        "src_pix_from_ref_pix": (src_pix_from_ref_pix, "B S 4 4"),
+    }
     if isinstance(view_weights, torch.Tensor):
-        check_shapes({"view_weights": (view_weights, "B S H W")}, {k: dims[k] for k in ("B", "S", "H", "W")})
-    elif isinstance(view_weights, str) and view_weights != "max":
+        specs["view_weights"] = (view_weights, "B S H W")
+    dims = check_shapes(specs)
+    views = dims["S"]
+    if isinstance(view_weights, str) and view_weights != "max":
         raise ValueError(f"view_weights: expected None, a tensor, 'max' or a callable, got {view_weights!r}")
     if depth_chunk is not None and depth_chunk < 1:
         raise ValueError(f"depth_chunk: expected a positive chunk size or None, got {depth_chunk}")
@@ -185,7 +184,7 @@ def correlation_volume(
             weight = similarity.amax(dim=1).clamp_min(0)
         else:
             weight = view_weights(similarity)
-            check_shapes({"view_weights(similarity)": (weight, "B H W")}, {"B": batch, "H": height, "W": width})
+            check_shapes({"hypotheses": (hypotheses, "B D H W"), "view_weights(similarity)": (weight, "B H W")})
         weights.append(weight)
         weighted_sum = weighted_sum + similarity * weight[:, None]
         weight_sum = weight_sum + weight[:, None]

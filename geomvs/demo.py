@@ -20,7 +20,8 @@ import torch
 from tqdm import tqdm
 
 from geomvs.cameras import MultiViewCameras, depth_to_points, project
-from geomvs.fusion import fuse_depth_maps, write_ply
+from geomvs.fusion import fuse_depth_maps
+from geomvs.ply import write_ply
 from geomvs.io import ViewPair, select_views, view_selection_scores, write_pair_txt, write_pfm
 from geomvs.io._atomic import atomic_write_bytes
 from geomvs.metrics import depth_metrics, dtu_scores

@@ -95,7 +95,9 @@ class FusedCloud(NamedTuple):
 def _as_view(view_id: int, view: FusionView, device: torch.device | str | None) -> FusionView:
     """Tensors on ``device``, shapes checked, the error naming the view."""
     if not isinstance(view, tuple) or len(view) < 3:
-        raise ValueError(f"view {view_id}: expected a FusionView (depth, intrinsics, extrinsics, ...), got {type(view).__name__}")
+        raise ValueError(
+            f"view {view_id}: expected a FusionView (depth, intrinsics, extrinsics, ...), got {type(view).__name__}"
+        )
     view = FusionView(*view)
 
     def tensor(x):

@@ -68,8 +68,8 @@ def _padded_table(input: torch.Tensor) -> torch.Tensor:
     return table.view(batch, -1, channels)
 
 
-def _tap_origins(layout: _Layout, dtype: torch.dtype, device: torch.device):
-    """Undeformed sample positions, in input pixels: y `(K, Ho, 1)` and x `(K, 1, Wo)`."""
+def _tap_origins(layout: _Layout, dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """Undeformed sample positions in input pixels: y `(K, Ho, 1)` and x `(K, 1, Wo)`."""
     (sh, sw), (ph, pw), (dh, dw), (kh, kw) = layout.stride, layout.padding, layout.dilation, layout.kernel
     out_h, out_w = layout.out_size
     tap_i = torch.arange(kh, dtype=dtype, device=device).repeat_interleave(kw) * dh
@@ -79,53 +79,60 @@ def _tap_origins(layout: _Layout, dtype: torch.dtype, device: torch.device):
     return (tap_i[:, None] + out_y)[:, :, None], (tap_j[:, None] + out_x)[:, None, :]
 
 
-def _corner_steps(width: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-    """`(1, 4, 1)`: table-row offsets of the 4 corners from the top-left sample, border shift included."""
+class _Sampler(NamedTuple):
+    """Per-call constants of ``_corners``."""
+
+    origin_y: torch.Tensor  # (K, Ho, 1)
+    origin_x: torch.Tensor  # (K, 1, Wo)
+    upper: torch.Tensor  # (1, 2, 1, 1): H, W: the largest top-left corner kept (a wholly outside one)
+    lower: torch.Tensor  # (1, 2, 1, 1): -2, -2
+    steps: torch.Tensor  # (1, 4, 1): table rows of the 4 corners from the top-left, border included
+    table_w: int
+
+
+def _sampler(layout: _Layout, in_size: tuple[int, int], dtype, index_dtype, device) -> _Sampler:
+    height, width = in_size
     table_w = width + 2 * _BORDER
     shift = _BORDER * table_w + _BORDER
-    return torch.tensor([shift, shift + 1, shift + table_w, shift + table_w + 1], dtype=dtype, device=device).view(
-        1, 4, 1
+    steps = [shift, shift + 1, shift + table_w, shift + table_w + 1]
+    return _Sampler(
+        *_tap_origins(layout, dtype, device),
+        upper=torch.tensor([height, width], dtype=dtype, device=device).view(1, 2, 1, 1),
+        lower=torch.full((1, 2, 1, 1), -_BORDER, dtype=dtype, device=device),
+        steps=torch.tensor(steps, dtype=index_dtype, device=device).view(1, 4, 1),
+        table_w=table_w,
     )
 
 
 def _corners(
-    dy: torch.Tensor,
-    dx: torch.Tensor,
-    mask: torch.Tensor,
-    origin_y: torch.Tensor,
-    origin_x: torch.Tensor,
-    steps: torch.Tensor,
-    in_size: tuple[int, int],
+    offset: torch.Tensor, mask: torch.Tensor, rows: slice, sampler: _Sampler
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Table rows and weights of the 4 bilinear corners of every (pixel, tap) of one chunk.
 
     Args:
-        dy, dx, mask: shape `(K, R, Wo)`: offsets and modulation of the chunk's R output rows.
-        origin_y, origin_x: `(K, R, 1)`, `(K, 1, Wo)`: undeformed positions (``_tap_origins``).
-        steps: `(1, 4, 1)`: corner offsets (``_corner_steps``); its dtype is the index dtype.
-        in_size: the input's (H, W).
+        offset: shape `(K, 2, R, Wo)`: (dy, dx) per tap of the chunk's R output rows.
+        mask: shape `(K, R, Wo)`: their modulation.
+        rows: the chunk's output rows.
+        sampler: per-call constants; ``sampler.steps.dtype`` is the index dtype.
 
     Returns:
         index `(R * Wo * K, 4)` and weight `(R * Wo * K, 4)`: one bag per (pixel, tap) in that order,
-        corners top-left, top-right, bottom-left, bottom-right. Differentiable in dy, dx and mask.
+        corners top-left, top-right, bottom-left, bottom-right. Differentiable in offset and mask.
     """
-    height, width = in_size
-    taps = dy.shape[0]
-    pos_y = dy + origin_y
-    pos_x = dx + origin_x
-    floor_y = pos_y.detach().floor()
-    floor_x = pos_x.detach().floor()
-    frac_y = pos_y - floor_y
-    frac_x = pos_x - floor_x
-    # Clamping to [-2, H] keeps both corners of a fully outside sample inside the zero border.
-    row = floor_y.clamp_(-_BORDER, height).to(steps.dtype)
-    col = floor_x.clamp_(-_BORDER, width).to(steps.dtype)
-    top_left = torch.add(col, row, alpha=width + 2 * _BORDER).reshape(taps, 1, -1)
-    index = top_left + steps  # (K, 4, R*Wo): planar, so the arithmetic vectorises
-    weight_bottom = mask * frac_y
-    weight_y = torch.stack([mask - weight_bottom, weight_bottom], 1).reshape(taps, 2, 1, -1)
-    weight_x = torch.stack([1 - frac_x, frac_x], 1).reshape(taps, 1, 2, -1)
-    weight = (weight_y * weight_x).reshape(taps * 4, -1)
+    taps, _, count, out_w = offset.shape
+    origin = torch.stack(
+        [sampler.origin_y[:, rows].expand(taps, count, out_w), sampler.origin_x.expand(taps, count, out_w)], 1
+    )
+    position = offset + origin
+    corner = position.detach().floor()
+    frac = position - corner  # (K, 2, R, Wo), y then x
+    # Clamping to [-2, H] keeps both corners of a wholly outside sample inside the zero border.
+    corner = torch.clamp(corner, sampler.lower, sampler.upper).to(sampler.steps.dtype)
+    top_left = torch.add(corner[:, 1], corner[:, 0], alpha=sampler.table_w).reshape(taps, 1, -1)
+    index = top_left + sampler.steps  # (K, 4, R*Wo): planar, so the arithmetic vectorises
+    lerp = torch.stack([1 - frac, frac], 2)  # (K, 2 (y, x), 2 (low, high), R, Wo)
+    weight_y = lerp[:, 0] * mask[:, None]
+    weight = (weight_y[:, :, None] * lerp[:, 1, None]).reshape(taps * 4, -1)
     # One 2-D transpose each puts the corners of a bag next to each other.
     index = index.view(taps * 4, -1).t().contiguous().view(-1, 4)
     weight = weight.t().contiguous().view(-1, 4)
@@ -152,20 +159,14 @@ def _forward(input, offset, mask, weight, bias, layout: _Layout) -> torch.Tensor
     table = _padded_table(input)
     kernel_t = weight.permute(2, 3, 1, 0).reshape(taps * channels, out_ch)
     offset = offset.view(batch, taps, 2, out_h, out_w)
-    origin_y, origin_x = _tap_origins(layout, pos_dtype, input.device)
     # int32 indices make embedding_bag faster; int64 only for tables past 2**31 rows.
     fits_int32 = (height + 2 * _BORDER) * (width + 2 * _BORDER) < 2**31
-    steps = _corner_steps(width, torch.int32 if fits_int32 else torch.int64, input.device)
+    index_dtype = torch.int32 if fits_int32 else torch.int64
+    sampler = _sampler(layout, (height, width), pos_dtype, index_dtype, input.device)
     out = input.new_empty(batch, out_ch, out_h * out_w)
     for b, rows in _chunks(batch, out_h, layout.chunk_rows):
         index, sample_weight = _corners(
-            offset[b, :, 0, rows].to(pos_dtype),
-            offset[b, :, 1, rows].to(pos_dtype),
-            mask[b, :, rows].to(pos_dtype),
-            origin_y[:, rows],
-            origin_x,
-            steps,
-            (height, width),
+            offset[b, :, :, rows].to(pos_dtype), mask[b, :, rows].to(pos_dtype), rows, sampler
         )
         columns = F.embedding_bag(index, table[b], mode="sum", per_sample_weights=sample_weight.to(table.dtype))
         # (pixels, O) then one transposing copy: faster than a GEMM writing the strided (O, pixels) slice.
@@ -208,17 +209,16 @@ class _ModulatedDeformConv2d(torch.autograd.Function):
         grad_offset = offset.new_zeros(offset5.shape) if need_offset else None
         grad_mask = mask.new_zeros(mask.shape) if need_mask else None
 
-        origin_y, origin_x = _tap_origins(layout, pos_dtype, input.device)
-        steps = _corner_steps(width, torch.int64, input.device)  # index_add_ is 2x faster with int64
+        # int64 indices: index_add_ is 2x faster with them than with int32.
+        sampler = _sampler(layout, (height, width), pos_dtype, torch.int64, input.device)
         for b, rows in _chunks(batch, out_h, layout.chunk_rows):
             grad_chunk = grad_out[b, :, rows.start * out_w : rows.stop * out_w]  # (O, R*Wo)
             leaves = [
-                offset5[b, :, 0, rows].detach().to(pos_dtype).requires_grad_(need_offset),
-                offset5[b, :, 1, rows].detach().to(pos_dtype).requires_grad_(need_offset),
+                offset5[b, :, :, rows].detach().to(pos_dtype).requires_grad_(need_offset),
                 mask[b, :, rows].detach().to(pos_dtype).requires_grad_(need_mask),
             ]
             with torch.set_grad_enabled(need_geometry):
-                index, sample_weight = _corners(*leaves, origin_y[:, rows], origin_x, steps, (height, width))
+                index, sample_weight = _corners(*leaves, rows, sampler)
                 sample_weight = sample_weight.to(table.dtype)
                 columns = None
                 if need_weight or need_geometry:
@@ -233,8 +233,7 @@ class _ModulatedDeformConv2d(torch.autograd.Function):
                 wanted = [leaf for leaf in leaves if leaf.requires_grad]
                 grads = iter(torch.autograd.grad(columns, wanted, grad_columns))
                 if need_offset:
-                    grad_offset[b, :, 0, rows] = next(grads)
-                    grad_offset[b, :, 1, rows] = next(grads)
+                    grad_offset[b, :, :, rows] = next(grads)
                 if need_mask:
                     grad_mask[b, :, rows] = next(grads)
             if need_input:

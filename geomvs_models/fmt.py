@@ -199,6 +199,11 @@ class FMTWithPathway(nn.Module):
 
         Raises:
             ValueError: if the shapes or channel counts disagree.
+
+        >>> model = FMTWithPathway(max_shape=(8, 8))
+        >>> out = model(torch.rand(1, 3, 32, 4, 5), torch.rand(1, 3, 16, 8, 10), torch.rand(1, 3, 8, 16, 20))
+        >>> out.stage1.shape, out.stage3.shape
+        (torch.Size([1, 3, 32, 4, 5]), torch.Size([1, 3, 8, 16, 20]))
         """
         c1, c2, c3 = self.channels
         dims = check_shapes(

@@ -19,7 +19,7 @@ from geomvs.cameras import (
     unproject,
 )
 
-REFERENCE = Path(__file__).resolve().parents[3] / "shared" / "reference" / "transmvsnet_official_v3_128x160"
+REFERENCE = Path(__file__).resolve().parents[1] / "data" / "transmvsnet_reference"
 
 
 def _points_in_front(batch, count, dtype, generator):
@@ -330,9 +330,8 @@ def test_official_stage_intrinsics_are_scaled(rig):
     assert torch.equal(odd.intrinsics, _official_stage_intrinsics(cams.intrinsics, 0.25))
 
 
-@pytest.mark.skipif(not (REFERENCE / "inputs.npz").exists(), reason="official reference data not present")
 def test_official_stage_projections_golden():
-    inputs = np.load(REFERENCE / "inputs.npz")
+    inputs = np.load(REFERENCE / "model_inputs.npz")
     full = MultiViewCameras.from_proj_matrices(torch.from_numpy(inputs["proj_stage3"]), 128, 160)
     for stage, scale in (("proj_stage1", 0.25), ("proj_stage2", 0.5), ("proj_stage3", 1.0)):
         expected = torch.from_numpy(inputs[stage])

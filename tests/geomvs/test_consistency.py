@@ -1,4 +1,5 @@
 import functools
+import itertools
 import math
 
 import numpy as np
@@ -68,7 +69,9 @@ def _reference_reprojection(ref_depth, src_depth, k_ref, e_ref, k_src, e_src):
     x = np.where(inside, xy[:, 0], 0.0)
     y = np.where(inside, xy[:, 1], 0.0)
     sampled = np.where(inside, _bilinear(src_depth.numpy(), x, y), 0.0)
-    lifted = unproject(torch.from_numpy(np.stack([x, y], -1))[None], torch.from_numpy(sampled)[None], k_src[None], e_src[None])
+    lifted = unproject(
+        torch.from_numpy(np.stack([x, y], -1))[None], torch.from_numpy(sampled)[None], k_src[None], e_src[None]
+    )
     back_xy, back_z = project(lifted, k_ref[None], e_ref[None])
     valid = inside & (ref_depth.reshape(-1).numpy() > 0) & (sampled > 0) & (back_z[0].numpy() > 0)
     return xy, sampled, back_xy[0].numpy(), back_z[0].numpy(), valid
@@ -93,7 +96,7 @@ def test_cardinality_and_batch_independence(batch, views):
     _, depths, k, e = _scene(5, 10, 14)
     rows = [((b + 1) % 5, [(b + 1 + j + 1) % 5 for j in range(views)]) for b in range(batch)]
     parts = [_split(_noisy(depths, 0.002, b), k, e, ref, srcs) for b, (ref, srcs) in enumerate(rows)]
-    args = [torch.cat(column) for column in zip(*parts)]
+    args = [torch.cat(column) for column in zip(*parts, strict=True)]
     out = reproject_depth(*args)
     geo = geometric_consistency(*args)
     dyn = dynamic_consistency(*args)
@@ -129,8 +132,12 @@ def test_reproject_matches_reference():
 def test_round_trip_same_camera_is_identity():
     _, depths, k, e = _scene(2, 9, 11)
     d = depths[0][None]
-    out = reproject_depth(d, d[:, None].repeat(1, 2, 1, 1), k[:1], e[:1], k[:1, None].repeat(1, 2, 1, 1), e[:1, None].repeat(1, 2, 1, 1))
-    v, u = torch.meshgrid(torch.arange(9.0, dtype=torch.float64), torch.arange(11.0, dtype=torch.float64), indexing="ij")
+    out = reproject_depth(
+        d, d[:, None].repeat(1, 2, 1, 1), k[:1], e[:1], k[:1, None].repeat(1, 2, 1, 1), e[:1, None].repeat(1, 2, 1, 1)
+    )
+    v, u = torch.meshgrid(
+        torch.arange(9.0, dtype=torch.float64), torch.arange(11.0, dtype=torch.float64), indexing="ij"
+    )
     grid = torch.stack((u, v), -1).expand(1, 2, 9, 11, 2)
     assert out.valid.all()
     torch.testing.assert_close(out.src_xy, grid, atol=1e-9, rtol=0)
@@ -146,7 +153,14 @@ def test_fronto_parallel_plane_closed_form():
     e_src = torch.eye(4, dtype=torch.float64).repeat(2, 1, 1)
     e_src[:, 0, 3] = -torch.tensor(shifts, dtype=torch.float64)  # camera centre at x = shift
     depth = torch.full((1, h, w), z0, dtype=torch.float64)
-    out = reproject_depth(depth, depth[:, None].repeat(1, 2, 1, 1), k[None], torch.eye(4, dtype=torch.float64)[None], k.expand(1, 2, 3, 3), e_src[None])
+    out = reproject_depth(
+        depth,
+        depth[:, None].repeat(1, 2, 1, 1),
+        k[None],
+        torch.eye(4, dtype=torch.float64)[None],
+        k.expand(1, 2, 3, 3),
+        e_src[None],
+    )
     u = torch.arange(w, dtype=torch.float64)
     for j, shift in enumerate(shifts):
         expected_x = u - f * shift / z0
@@ -174,17 +188,21 @@ def test_missing_depth_is_invalid_and_finite():
         assert torch.isfinite(result.depth).all() and torch.isfinite(result.points).all()
 
 
-def test_reproject_gradcheck():
+def test_gradcheck():
     _, depths, k, e = _scene(3, 5, 6)
-    args = list(_split(_noisy(depths, 0.002), k, e, 0, [1, 2]))
-    args[0] = args[0].clone().requires_grad_(True)
-    args[1] = args[1].clone().requires_grad_(True)
+    args = tuple(x.clone().requires_grad_(True) for x in _split(_noisy(depths, 0.002), k, e, 0, [1, 2]))
 
-    def fn(ref_depth, src_depths):
-        out = reproject_depth(ref_depth, src_depths, *args[2:])
+    def round_trip(*inputs):
+        out = reproject_depth(*inputs)
         return out.reprojected_xy, out.reprojected_depth, out.src_depth
 
-    assert torch.autograd.gradcheck(fn, (args[0], args[1]), eps=1e-6, atol=1e-5)
+    def averaged(*inputs):
+        out = geometric_consistency(*inputs, pixel_threshold=2.0, depth_threshold=0.02)
+        return out.depth, out.points
+
+    assert geometric_consistency(*args, pixel_threshold=2.0, depth_threshold=0.02).num_consistent.sum() >= 10
+    assert torch.autograd.gradcheck(round_trip, args, eps=1e-6, atol=1e-4)
+    assert torch.autograd.gradcheck(averaged, args, eps=1e-6, atol=1e-4)
 
 
 # --- geometric consistency --------------------------------------------------------------------------
@@ -252,7 +270,9 @@ def test_geometric_average_matches_reference():
     args = _split(noisy, k, e, 1, [0, 2, 3])
     geo = geometric_consistency(*args, pixel_threshold=1.0, depth_threshold=0.01)
     rep = reproject_depth(*args)
-    v, u = torch.meshgrid(torch.arange(16.0, dtype=torch.float64), torch.arange(20.0, dtype=torch.float64), indexing="ij")
+    v, u = torch.meshgrid(
+        torch.arange(16.0, dtype=torch.float64), torch.arange(20.0, dtype=torch.float64), indexing="ij"
+    )
     dist = ((rep.reprojected_xy[..., 0] - u) ** 2 + (rep.reprojected_xy[..., 1] - v) ** 2).sqrt()
     rel = (rep.reprojected_depth - args[0][:, None]).abs() / args[0][:, None]
     masks = rep.valid & (dist < 1.0) & (rel < 0.01)
@@ -264,7 +284,9 @@ def test_geometric_average_matches_reference():
     own = depth_to_points(args[0], args[2], args[3])
     src_points = torch.stack(
         [
-            unproject(rep.reprojected_xy[:, j].reshape(1, -1, 2), rep.reprojected_depth[:, j].reshape(1, -1), args[2], args[3]).reshape(1, 16, 20, 3)
+            unproject(
+                rep.reprojected_xy[:, j].reshape(1, -1, 2), rep.reprojected_depth[:, j].reshape(1, -1), args[2], args[3]
+            ).reshape(1, 16, 20, 3)
             for j in range(3)
         ],
         dim=1,
@@ -312,7 +334,9 @@ def _naive_dynamic(args, thres_view):
     count10 = np.zeros((h, w), dtype=np.int64)
     own = depth_to_points(ref_depth, k_ref, e_ref)[0].numpy()
     lifted = [
-        unproject(rep.reprojected_xy[:, j].reshape(1, -1, 2), rep.reprojected_depth[:, j].reshape(1, -1), k_ref, e_ref)[0]
+        unproject(rep.reprojected_xy[:, j].reshape(1, -1, 2), rep.reprojected_depth[:, j].reshape(1, -1), k_ref, e_ref)[
+            0
+        ]
         .reshape(h, w, 3)
         .numpy()
         for j in range(views)
@@ -337,7 +361,9 @@ def _naive_dynamic(args, thres_view):
                     keep = True
             mask[y, x] = keep
             count10[y, x] = len(passes[10])
-            depth[y, x] = (d + sum(float(rep.reprojected_depth[0, j, y, x]) for j in passes[10])) / (1 + len(passes[10]))
+            depth[y, x] = (d + sum(float(rep.reprojected_depth[0, j, y, x]) for j in passes[10])) / (
+                1 + len(passes[10])
+            )
             points[y, x] = (own[y, x] + sum(lifted[j][y, x] for j in passes[10])) / (1 + len(passes[10]))
     return mask, depth, points, count10
 
@@ -361,7 +387,7 @@ def test_dynamic_levels_and_thres_view():
     _, depths, k, e = _scene(6, 16, 20)
     args = _split(_noisy(depths, 0.003), k, e, 0, [1, 2, 3, 4, 5])
     masks = [dynamic_consistency(*args, thres_view=t).mask for t in (1, 2, 3, 5)]
-    for loose, strict in zip(masks, masks[1:]):
+    for loose, strict in itertools.pairwise(masks):
         assert bool((strict <= loose).all())
     # Level 10 is the fixed-threshold check at 2.5 px and 10 / 1300.
     level10 = geometric_consistency(*args, pixel_threshold=2.5, depth_threshold=10 / 1300)

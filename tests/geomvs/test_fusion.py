@@ -50,7 +50,9 @@ def test_smoke():
 def test_fused_ground_truth_lies_on_the_sphere(method, average):
     depths, images, k, e = _sphere(5, 72, 96)
     pairs = _all_pairs(5)
-    cloud = fuse_depth_maps(depths, None, images, k, e, pairs, method=method, average=average, min_views=2, progress=False)
+    cloud = fuse_depth_maps(
+        depths, None, images, k, e, pairs, method=method, average=average, min_views=2, progress=False
+    )
     error = _surface_error(cloud.points)
     assert len(cloud.points) > 0.8 * int((depths > 0).sum())
     # Bilinear depth between pixel centres cuts the sphere's chords: ~1e-4 of the radius at this scale.
@@ -59,8 +61,17 @@ def test_fused_ground_truth_lies_on_the_sphere(method, average):
     assert error.max() < 0.02
     if method == "geometric":
         tight = fuse_depth_maps(
-            depths, None, images, k, e, pairs, average=average, min_views=2, pixel_threshold=0.1,
-            depth_threshold=2e-4, progress=False,
+            depths,
+            None,
+            images,
+            k,
+            e,
+            pairs,
+            average=average,
+            min_views=2,
+            pixel_threshold=0.1,
+            depth_threshold=2e-4,
+            progress=False,
         )
         assert len(tight.points) > 0.7 * len(cloud.points)
         assert _surface_error(tight.points).max() < 1e-3
@@ -68,7 +79,11 @@ def test_fused_ground_truth_lies_on_the_sphere(method, average):
 
 def test_depth_average_stays_on_the_pixel_ray_and_colours_match():
     depths, images, k, e = _room(4, 24, 32)
-    fused = list(iter_fused_views(lambda i: FusionView(depths[i], k[i], e[i], images[i]), _all_pairs(4), min_views=2, progress=False))
+    fused = list(
+        iter_fused_views(
+            lambda i: FusionView(depths[i], k[i], e[i], images[i]), _all_pairs(4), min_views=2, progress=False
+        )
+    )
     assert [f.view for f in fused] == [0, 1, 2, 3]
     for f in fused:
         assert isinstance(f, FusedView) and f.mask.shape == (24, 32) and f.mask.sum() == len(f.points)
@@ -90,12 +105,24 @@ def test_masks_follow_the_consistency_functions():
             fused = list(
                 iter_fused_views(
                     lambda i: FusionView(noisy[i], k[i], e[i], images[i], confidence[i]),
-                    pairs, method=method, conf_threshold=conf_threshold, min_views=2, progress=False,
+                    pairs,
+                    method=method,
+                    conf_threshold=conf_threshold,
+                    min_views=2,
+                    progress=False,
                 )
             )
-            for (ref, srcs), f in zip(pairs, fused):
+            for (ref, srcs), f in zip(pairs, fused, strict=True):
                 option = {"min_views": 2} if method == "geometric" else {"thres_view": 2}
-                expected = check(noisy[ref][None], noisy[srcs][None], k[ref][None], e[ref][None], k[srcs][None], e[srcs][None], **option).mask[0]
+                expected = check(
+                    noisy[ref][None],
+                    noisy[srcs][None],
+                    k[ref][None],
+                    e[ref][None],
+                    k[srcs][None],
+                    e[srcs][None],
+                    **option,
+                ).mask[0]
                 if conf_threshold is not None:
                     expected = expected & (confidence[ref] > conf_threshold)
                 np.testing.assert_array_equal(f.mask, expected.numpy())
@@ -114,13 +141,13 @@ def test_loader_streams_and_matches_in_memory():
         return FusionView(depth, k[i], e[i], images[i])
 
     most = 0
-    for fused in iter_fused_views(load_view, pairs, min_views=2, progress=False):
+    for _ in iter_fused_views(load_view, pairs, min_views=2, progress=False):
         most = max(most, sum(ref() is not None for ref in alive))
     assert most <= 4  # the reference and its three sources
     assert len(loads) < 4 * len(pairs)  # views shared by consecutive entries are not reloaded
     streamed = fuse_views(load_view, pairs, min_views=2, progress=False)
     in_memory = fuse_depth_maps(depths, None, images, k, e, pairs, min_views=2, progress=False)
-    for a, b in zip(streamed, in_memory):
+    for a, b in zip(streamed, in_memory, strict=True):
         np.testing.assert_array_equal(a, b)
     counts = [f.mask.sum() for f in iter_fused_views(load_view, pairs, min_views=2, progress=False)]
     np.testing.assert_array_equal(np.bincount(in_memory.view_index, minlength=6), counts)

@@ -149,14 +149,16 @@ def test_linear_noncontiguous_inputs():
     torch.testing.assert_close(linear_attention(qt, k, vt), linear_attention(q, k, v), rtol=1e-14, atol=1e-14)
 
 
-def test_linear_float16_large_source_does_not_overflow():
+@pytest.mark.parametrize("dtype,tol", [(torch.float16, 1e-2), (torch.bfloat16, 5e-2)])
+def test_linear_half_precision_large_source(dtype, tol):
     # S = 80000 tokens of values near 1: unguarded float16 sums would reach ~1e5 > 65504
     q, k, v = _qkv(1, 3, 80000, 1, 4, dtype=torch.float32)
     v = v.abs() + 1.0
     ref = linear_attention(q, k, v)
-    out = linear_attention(q.half(), k.half(), v.half())
+    out = linear_attention(q.to(dtype), k.to(dtype), v.to(dtype))
+    assert out.dtype == dtype
     assert bool(torch.isfinite(out).all())
-    torch.testing.assert_close(out.float(), ref, rtol=1e-2, atol=1e-2)
+    torch.testing.assert_close(out.float(), ref, rtol=tol, atol=tol)
 
 
 def test_softmax_matches_naive_loop():
