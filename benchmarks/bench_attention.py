@@ -95,6 +95,19 @@ def available_bytes() -> int:
     return kib * 1024 if kib is not None else os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
 
 
+def wait_until_idle(timeout: float) -> None:
+    """Wait (up to `timeout` s) until this process is the only runnable one for 3 s in a row (Linux)."""
+    deadline, quiet = time.time() + timeout, 0
+    while time.time() < deadline and quiet < 3:
+        try:
+            with open("/proc/loadavg") as f:
+                running = int(f.read().split()[3].split("/")[0])
+        except (OSError, ValueError, IndexError):
+            return
+        quiet = quiet + 1 if running <= 1 else 0
+        time.sleep(1.0)
+
+
 def machine_info(threads: int) -> dict:
     model = platform.processor()
     try:
@@ -114,13 +127,34 @@ def machine_info(threads: int) -> dict:
     }
 
 
+def _cpu_seconds() -> tuple[float, float] | None:
+    """(busy CPU seconds of the whole machine, CPU seconds of this process), or None off Linux."""
+    try:
+        with open("/proc/stat") as f:
+            ticks = [int(t) for t in f.readline().split()[1:]]
+    except (OSError, ValueError):
+        return None
+    busy = sum(ticks) - ticks[3] - (ticks[4] if len(ticks) > 4 else 0)  # all but idle and iowait
+    own = os.times()
+    return busy / os.sysconf("SC_CLK_TCK"), own.user + own.system
+
+
+def other_load(start: tuple[float, float] | None, wall_s: float) -> float | None:
+    """Share of the machine's CPUs that other processes used since `start` (0 = had it to itself)."""
+    end = _cpu_seconds()
+    if start is None or end is None or wall_s <= 0:
+        return None
+    others = (end[0] - start[0]) - (end[1] - start[1])
+    return max(others, 0.0) / (wall_s * (os.cpu_count() or 1))
+
+
 def measure(
     cases: dict[str, Callable[[], object]], *, threads: int, rounds: int, min_run_time: float, label: str, sub_label: str
 ):
     """Time every case in interleaved rounds, after a warm-up call that also gives the peak memory.
 
     Returns:
-        {name: (merged Measurement, peak MiB or None)}.
+        {name: (merged Measurement, peak MiB or None, other processes' CPU share during the rounds)}.
     """
     peaks = {name: peak_memory_mib(fn) for name, fn in cases.items()}  # doubles as the warm-up
     timers = {
@@ -130,14 +164,16 @@ def measure(
         for name, fn in cases.items()
     }
     runs: dict[str, list] = {name: [] for name in cases}
+    start, started = _cpu_seconds(), time.perf_counter()
     for _ in range(rounds):
         for name, timer in timers.items():
             runs[name].append(timer.blocked_autorange(min_run_time=min_run_time))
-    return {name: (benchmark.Measurement.merge(ms)[0], peaks[name]) for name, ms in runs.items()}
+    load = other_load(start, time.perf_counter() - started)
+    return {name: (benchmark.Measurement.merge(ms)[0], peaks[name], load) for name, ms in runs.items()}
 
 
 def record(results: list, measurements: list, case: dict, measured) -> None:
-    measurement, peak = measured
+    measurement, peak, load = measured
     times = torch.tensor(measurement.times, dtype=torch.float64)
     q25, q75 = times.quantile(torch.tensor([0.25, 0.75], dtype=torch.float64)).tolist()
     row = dict(case)
@@ -147,6 +183,7 @@ def record(results: list, measurements: list, case: dict, measured) -> None:
         min_ms=float(times.min()) * 1e3,
         repeats=len(times),
         peak_mib=peak,
+        other_cpu_share=load,
     )
     results.append(row)
     measurements.append(measurement)
@@ -226,22 +263,29 @@ def main() -> None:
     parser.add_argument("--tokens", type=int, default=20480)
     parser.add_argument("--small-tokens", type=int, default=2048, help="where the dense formulation also runs")
     parser.add_argument("--quick", action="store_true", help="skip softmax at the full token count")
+    parser.add_argument("--wait-idle", type=float, default=0.0, metavar="SECONDS",
+                        help="first wait up to this long for no other runnable process (shared machines)")
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
     args.measurements = []
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
 
+    if args.wait_idle > 0:
+        wait_until_idle(args.wait_idle)
     load_start = os.getloadavg()
     started = time.time()
     results: list[dict] = []
     skipped: list[dict] = []
-    full = ["linear", "linear_einsum", "linear_dense"] + ([] if args.quick else ["softmax_sdpa"])
+    # the linear-time cases first: on a shared machine the short quiet spell goes to them
     for batch in (1, 4):
-        bench_attention(results, skipped, args, args.tokens, batch, full)
+        bench_attention(results, skipped, args, args.tokens, batch, ["linear", "linear_einsum"])
+    bench_fmt(results, args, 5, 128, 160)
     for batch in (1, 4):
         bench_attention(results, skipped, args, args.small_tokens, batch, list(METHODS))
-    bench_fmt(results, args, 5, 128, 160)
+    quadratic = ["linear_dense"] + ([] if args.quick else ["softmax_sdpa"])
+    for batch in (1, 4):
+        bench_attention(results, skipped, args, args.tokens, batch, quadratic)
 
     benchmark.Compare(args.measurements).print()
     speedups = {}
@@ -262,10 +306,11 @@ def main() -> None:
     for row in skipped:
         print(f"  skipped {row['impl']} at {row['tokens']} tokens, batch {row['batch']}: {row['reason']}")
     load_end = os.getloadavg()
-    contended = max(load_start[0], load_end[0]) > 0.5 * (os.cpu_count() or 1)
+    busy = sorted({f"{r['case']}/{r['impl']}" for r in results if (r["other_cpu_share"] or 0) > 0.1})
+    contended = bool(busy)
     if contended:
-        print(f"\nwarning: the machine was busy (load average {load_start[0]:.1f} -> {load_end[0]:.1f} on "
-              f"{os.cpu_count()} CPUs); times are inflated and noisy")
+        print(f"\nwarning: other processes used over 10% of the CPUs while timing {', '.join(busy)}: "
+              "those times are inflated and noisy (see other_cpu_share in the JSON)")
 
     record_json = {
         "benchmark": "attention",

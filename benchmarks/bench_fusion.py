@@ -28,24 +28,30 @@ writes ``benchmarks/results/fusion.json``.
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
-import platform
-import statistics
-import subprocess
-import sys
-import tempfile
-import time
-from pathlib import Path
 
-import numpy as np
-import torch
-from scipy.ndimage import map_coordinates
+# libgomp's idle threads spin; when other jobs share the cores, a spinning thread holds a core its partner
+# needs and 2-thread runs get 10-30x slower (measured here). Passive waiting avoids that; it must be set
+# before torch loads the OpenMP runtime. An OMP_WAIT_POLICY already in the environment wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from geomvs.fusion import FusionView, fuse_depth_maps, fuse_views, write_ply
-from geomvs.io import read_pfm, write_pfm
-from geomvs.synthetic import random_scene, render, ring_cameras
+import argparse  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import statistics  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from scipy.ndimage import map_coordinates  # noqa: E402
+
+from geomvs.fusion import FusionView, fuse_depth_maps, fuse_views, write_ply  # noqa: E402
+from geomvs.io import read_pfm, write_pfm  # noqa: E402
+from geomvs.synthetic import random_scene, render, ring_cameras  # noqa: E402
 
 
 def estimates(depths: torch.Tensor, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -291,6 +297,8 @@ def _stream_child(folder: str, method: str, threads: int) -> None:
     base = _memory_mb("VmRSS")
     start = time.perf_counter()
     cloud = fuse_views(load_view, pairs, method=method, conf_threshold=0.3, min_views=3, progress=False)
+    fused = time.perf_counter()
+    fusion_peak = _memory_mb("VmHWM") - base
     write_ply(root / f"fused_{method}.ply", cloud.points, cloud.colors)
     seconds = time.perf_counter() - start
     cloud_mb = (cloud.points.nbytes + cloud.colors.nbytes + cloud.view_index.nbytes) / 2**20
@@ -298,8 +306,10 @@ def _stream_child(folder: str, method: str, threads: int) -> None:
         json.dumps(
             {
                 "seconds": seconds,
+                "write_ply_s": seconds - (fused - start),
                 "points": len(cloud.points),
                 "peak_rss_above_start_mb": _memory_mb("VmHWM") - base,
+                "peak_rss_above_start_before_ply_mb": fusion_peak,
                 "fused_cloud_mb": cloud_mb,
             }
         )
@@ -368,6 +378,7 @@ def main() -> None:
         "torch": torch.__version__,
         "numpy": np.__version__,
         "threads": args.threads,
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
         "timing": f"{args.repeats} round-robin runs per variant after one warm-up call; wall-clock median, IQR "
         "and min by time.perf_counter, process CPU time by time.process_time",
         "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
@@ -377,7 +388,10 @@ def main() -> None:
     args.output.parent.mkdir(parents=True, exist_ok=True)
     args.output.write_text(json.dumps(record, indent=2) + "\n")
 
-    print(f"torch {torch.__version__}, {args.threads} threads, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}")
+    print(
+        f"torch {torch.__version__}, {args.threads} threads, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}, "
+        f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}"
+    )
     cfg = dynamic["config"]
     print(f"\n(a) dynamic fusion, {cfg['views']} views {cfg['H']}x{cfg['W']}, {cfg['src_views']} sources, PLY included")
     print(f"{'variant':<16}{'median s':>10}{'IQR s':>9}{'min s':>9}{'cpu s':>9}{'points':>10}")
@@ -396,11 +410,12 @@ def main() -> None:
         f"\n(b) streamed fusion from PFM files, {cfg['views']} views {cfg['H']}x{cfg['W']}, {cfg['src_views']} sources"
         f" (all views in memory would be {streamed['all_views_in_memory_mb']:.0f} MB)"
     )
-    print(f"{'method':<16}{'seconds':>10}{'points':>10}{'peak MB':>10}{'cloud MB':>10}")
+    print(f"{'method':<12}{'seconds':>9}{'of it PLY':>11}{'points':>10}{'peak MB':>9}{'w/o PLY':>9}{'cloud MB':>10}")
     for method in ("geometric", "dynamic"):
         r = streamed[method]
         print(
-            f"{method:<16}{r['seconds']:>10.2f}{r['points']:>10d}{r['peak_rss_above_start_mb']:>10.0f}"
+            f"{method:<12}{r['seconds']:>9.2f}{r['write_ply_s']:>11.2f}{r['points']:>10d}"
+            f"{r['peak_rss_above_start_mb']:>9.0f}{r['peak_rss_above_start_before_ply_mb']:>9.0f}"
             f"{r['fused_cloud_mb']:>10.0f}"
         )
 

@@ -7,6 +7,8 @@ Conventions, declared once for the whole package:
 * Depth is the camera-frame z (not the ray length), in the cameras' units (mm for DTU).
 * Pixel centres are integer coordinates: pixel ``(u, v)`` (column, row) is the ray ``K^-1 [u, v, 1]``, as
   the MVSNet family assumes; bilinear sampling uses ``grid_sample(..., align_corners=True)``.
+* Subpackages: ``geomvs.io`` (PFM, cam.txt, pair.txt, view selection), ``geomvs.metrics``,
+  ``geomvs.synthetic`` (procedural scenes with exact ground truth), ``geomvs.data`` (dataset loaders).
 * Tensors are batched and channels-first: images `(B, 3, H, W)`, features `(B, C, H, W)`, hypotheses
   `(B, D, H, W)`, volumes `(B, C, D, H, W)`; multi-view stacks `(B, V, ...)` with view 0 the reference.
 """
@@ -23,6 +25,15 @@ from geomvs.cameras import (
     scale_intrinsics,
     unproject,
 )
+from geomvs.consistency import (
+    FilteredDepth,
+    GeometricConsistency,
+    Reprojection,
+    dynamic_consistency,
+    filter_depth,
+    geometric_consistency,
+    reproject_depth,
+)
 from geomvs.cost import (
     CostVolume,
     aggregate_views,
@@ -32,6 +43,7 @@ from geomvs.cost import (
     pairwise_correlation,
     variance_cost,
 )
+from geomvs.fusion import FusedCloud, fuse_depth_maps, fuse_views, iter_fused_views
 from geomvs.hypotheses import (
     cascade_hypotheses,
     inverse_depth_hypotheses,
@@ -39,6 +51,9 @@ from geomvs.hypotheses import (
     uniform_hypotheses,
     upsample_depth,
 )
+from geomvs.metrics import blendedmvs_metrics, depth_metrics, dtu_scores, fscore
+from geomvs.plane_sweep import PlaneSweepResult, plane_sweep_depth, zncc
+from geomvs.ply import write_ply
 from geomvs.regression import entropy, max_probability, mvsnet_confidence, soft_argmin, winner_take_all
 from geomvs.warping import Warped, sampling_grid, warp_features
 
@@ -55,6 +70,25 @@ __all__ = [
     "relative_transform",
     "scale_intrinsics",
     "unproject",
+    "FilteredDepth",
+    "GeometricConsistency",
+    "Reprojection",
+    "dynamic_consistency",
+    "filter_depth",
+    "geometric_consistency",
+    "reproject_depth",
+    "FusedCloud",
+    "fuse_depth_maps",
+    "fuse_views",
+    "iter_fused_views",
+    "blendedmvs_metrics",
+    "depth_metrics",
+    "dtu_scores",
+    "fscore",
+    "PlaneSweepResult",
+    "plane_sweep_depth",
+    "zncc",
+    "write_ply",
     "CostVolume",
     "aggregate_views",
     "correlation_volume",

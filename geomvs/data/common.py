@@ -61,7 +61,7 @@ def _require_file(path: Path, what: str) -> Path:
 
 
 def read_image(path: str | os.PathLike) -> np.ndarray:
-    """Read a JPEG/PNG image as RGB float32 in ``[0, 1]`` (``uint8 / 255``), as the official loaders.
+    """Read a JPEG/PNG image with Pillow as RGB float32 in ``[0, 1]`` (``uint8 / 255``), as the official loaders.
 
     Grey images are repeated to three channels and an alpha channel is dropped (the official code
     would fail on both; real MVS data is RGB).
@@ -78,7 +78,7 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     """
     file = _require_file(Path(path), "an 8-bit RGB image (jpg/png)")
     try:
-        pixels = iio.imread(file)
+        pixels = iio.imread(file, plugin="pillow")
     except Exception as error:  # imageio raises plugin-specific types for corrupt files
         raise ValueError(f"{file}: expected an 8-bit RGB image (jpg/png), could not decode it: {error}") from None
     if pixels.dtype != np.uint8:
@@ -108,7 +108,7 @@ def read_mask_image(path: str | os.PathLike, *, threshold: float = 10.0) -> np.n
     """
     file = _require_file(Path(path), "a single-channel 8-bit mask image (png)")
     try:
-        pixels = iio.imread(file)
+        pixels = iio.imread(file, plugin="pillow")
     except Exception as error:  # see read_image
         raise ValueError(f"{file}: expected a single-channel mask image, could not decode it: {error}") from None
     if pixels.ndim != 2:
