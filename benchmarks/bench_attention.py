@@ -8,11 +8,13 @@ small token count where all of them fit.
 
 Every case: pinned seed, inference mode, a warm-up call, then ``torch.utils.benchmark`` blocked
 measurements in interleaved rounds (so a burst of load on a shared machine hits all methods alike),
-merged; median and IQR over all repeats. Peak memory: the rise of the process's peak resident set
-(``VmHWM``, reset through ``/proc/self/clear_refs``) during one call, above the inputs.
+merged; median, IQR and min over all repeats. Each case group also records the share of the CPUs
+other processes used while it ran (``other_cpu_share``), and a group disturbed by more than 10% is
+redone (``--retries``). Peak memory: the rise of the process's peak resident set (``VmHWM``, reset
+through ``/proc/self/clear_refs``) during one call, above the inputs.
 
-Usage: ``python benchmarks/bench_attention.py [--threads 2] [--rounds 3] [--quick]``; writes
-``benchmarks/results/attention.json``.
+Usage: ``python benchmarks/bench_attention.py [--threads 2] [--rounds 5] [--quick] [--wait-idle 600]``;
+writes ``benchmarks/results/attention.json``.
 """
 
 from __future__ import annotations
@@ -148,10 +150,12 @@ def other_load(start: tuple[float, float] | None, wall_s: float) -> float | None
     return max(others, 0.0) / (wall_s * (os.cpu_count() or 1))
 
 
-def measure(
-    cases: dict[str, Callable[[], object]], *, threads: int, rounds: int, min_run_time: float, label: str, sub_label: str
-):
+def measure(cases: dict[str, Callable[[], object]], args, *, rounds: int, label: str, sub_label: str):
     """Time every case in interleaved rounds, after a warm-up call that also gives the peak memory.
+
+    Where other processes took over 10% of the CPUs meanwhile, the rounds are redone (after waiting
+    up to a minute, or ``args.wait_idle`` s, for the machine to go idle) up to ``args.retries``
+    times, keeping the least disturbed attempt.
 
     Returns:
         {name: (merged Measurement, peak MiB or None, other processes' CPU share during the rounds)}.
@@ -159,16 +163,25 @@ def measure(
     peaks = {name: peak_memory_mib(fn) for name, fn in cases.items()}  # doubles as the warm-up
     timers = {
         name: benchmark.Timer(
-            "fn()", globals={"fn": fn}, num_threads=threads, label=label, sub_label=sub_label, description=name
+            "fn()", globals={"fn": fn}, num_threads=args.threads, label=label, sub_label=sub_label, description=name
         )
         for name, fn in cases.items()
     }
-    runs: dict[str, list] = {name: [] for name in cases}
-    start, started = _cpu_seconds(), time.perf_counter()
-    for _ in range(rounds):
-        for name, timer in timers.items():
-            runs[name].append(timer.blocked_autorange(min_run_time=min_run_time))
-    load = other_load(start, time.perf_counter() - started)
+    best = None
+    for attempt in range(args.retries + 1):
+        if attempt:
+            wait_until_idle(max(args.wait_idle, 60.0))
+        runs: dict[str, list] = {name: [] for name in cases}
+        start, started = _cpu_seconds(), time.perf_counter()
+        for _ in range(rounds):
+            for name, timer in timers.items():
+                runs[name].append(timer.blocked_autorange(min_run_time=args.min_run_time))
+        load = other_load(start, time.perf_counter() - started)
+        if best is None or (load is not None and load < best[1]):
+            best = (runs, load if load is not None else 0.0)
+        if load is None or load <= 0.1:
+            break
+    runs, load = best
     return {name: (benchmark.Measurement.merge(ms)[0], peaks[name], load) for name, ms in runs.items()}
 
 
@@ -211,12 +224,12 @@ def bench_attention(results: list, skipped: list, args, tokens: int, batch: int,
         group[name] = (lambda fn: lambda: fn(q, k, v))(METHODS[name])
     label = f"attention, {tokens} tokens"
     with torch.inference_mode():
-        opts = dict(threads=args.threads, min_run_time=args.min_run_time, label=label, sub_label=f"batch {batch}")
-        measured = measure(linear_time, rounds=args.rounds, **opts)
+        opts = dict(label=label, sub_label=f"batch {batch}")
+        measured = measure(linear_time, args, rounds=args.rounds, **opts)
         if quadratic:
             # seconds a call at the full size: one round, its repeats within one measurement
             rounds = 1 if tokens > 4096 else args.rounds
-            measured.update(measure(quadratic, rounds=rounds, **opts))
+            measured.update(measure(quadratic, args, rounds=rounds, **opts))
     for name in methods:
         if name in measured:
             row = {"case": "attention", "impl": name, "tokens": tokens, "batch": batch}
@@ -239,11 +252,8 @@ def bench_fmt(results: list, args, views: int, height: int, width: int) -> None:
         cases[f"fmt_with_pathway[{impl}]"] = (lambda m: lambda: m(stage1, stage2, stage3))(model)
     label = f"FMT, V={views}, {height}x{width} tokens"
     with torch.inference_mode():
-        # about a second a call: fewer rounds
-        measured = measure(
-            cases, threads=args.threads, rounds=min(args.rounds, 3), min_run_time=args.min_run_time, label=label,
-            sub_label="batch 1",
-        )
+        # tenths of a second a call: fewer rounds
+        measured = measure(cases, args, rounds=min(args.rounds, 3), label=label, sub_label="batch 1")
     for name, m in measured.items():
         module, impl = name.rstrip("]").split("[")
         row = {"case": module, "impl": impl, "tokens": height * width, "batch": 1, "views": views}
@@ -265,6 +275,8 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="skip softmax at the full token count")
     parser.add_argument("--wait-idle", type=float, default=0.0, metavar="SECONDS",
                         help="first wait up to this long for no other runnable process (shared machines)")
+    parser.add_argument("--retries", type=int, default=2,
+                        help="redo a case group disturbed by other processes up to this many times")
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
     args.measurements = []

@@ -14,8 +14,9 @@ of each stage with 32 / 16 / 8 output channels), to compare with the official to
 which takes about 33 s for them on the 2-core development machine (quoted, not measured here: torchvision
 is no dependency). Forward + backward is timed for ``ours`` and ``conv2d``.
 
-Times are medians over ``torch.utils.benchmark`` blocks after warm-up; the peak memory is the increase of
-the peak RSS of a fresh subprocess during one call. Writes ``benchmarks/results/deform_conv.json``::
+Times are medians over ``torch.utils.benchmark`` blocks after warm-up, retaken (up to 6 times) while other
+processes used more than 10% of the CPUs meanwhile; the peak memory is the peak RSS of a fresh subprocess
+during one call above its RSS before it. Writes ``benchmarks/results/deform_conv.json``::
 
     python benchmarks/bench_deform_conv.py            # about 2 minutes on 2 idle cores
     python benchmarks/bench_deform_conv.py --quick    # smaller sizes, no subprocess memory runs
@@ -99,21 +100,56 @@ def make_call(method, inputs):
     raise ValueError(f"method: unknown {method!r}")
 
 
+def _cpu_seconds():
+    """(CPU seconds busy on the whole machine, CPU seconds of this process), from /proc and os.times."""
+    with open("/proc/stat") as f:
+        ticks = [int(v) for v in f.readline().split()[1:9]]
+    busy = (sum(ticks) - ticks[3] - ticks[4]) / os.sysconf("SC_CLK_TCK")
+    own = os.times()
+    return busy, own.user + own.system
+
+
+def guarded(run, max_tries=6, max_foreign=0.1):
+    """Repeat ``run()`` while other processes took more than ``max_foreign`` of the CPUs meanwhile.
+
+    On a shared machine a busy neighbour slows every OpenMP barrier by a scheduler time slice, which
+    would otherwise be measured as our cost. The record keeps the foreign share of the kept try.
+    """
+    for _ in range(max_tries):
+        busy0, own0 = _cpu_seconds()
+        start = time.perf_counter()
+        result = run()
+        wall = time.perf_counter() - start
+        busy1, own1 = _cpu_seconds()
+        foreign = max(0.0, (busy1 - busy0) - (own1 - own0)) / (wall * os.cpu_count())
+        if foreign <= max_foreign:
+            break
+    return result | {"foreign_cpu_share": round(foreign, 3)}
+
+
 def measure(fn, threads, min_run_time, warmup=2):
     """Median over torch.utils.benchmark blocks after warm-up."""
     for _ in range(warmup):
         fn()
     timer = benchmark.Timer(stmt="fn()", globals={"fn": fn}, num_threads=threads)
-    m = timer.blocked_autorange(min_run_time=min_run_time)
-    return {"median_s": m.median, "iqr_s": m.iqr, "min_s": min(m.times), "blocks": len(m.times)}
+
+    def run():
+        m = timer.blocked_autorange(min_run_time=min_run_time)
+        return {"median_s": m.median, "iqr_s": m.iqr, "min_s": min(m.times), "blocks": len(m.times)}
+
+    return guarded(run)
 
 
 def measure_repeats(fn, threads, repeats):
     """Median of single runs (for statements of seconds), after one warm-up run."""
     fn()
     timer = benchmark.Timer(stmt="fn()", globals={"fn": fn}, num_threads=threads)
-    times = sorted(timer.timeit(number=1).mean for _ in range(repeats))
-    return {"median_s": times[len(times) // 2], "min_s": times[0], "max_s": times[-1], "repeats": repeats}
+
+    def run():
+        times = sorted(timer.timeit(number=1).mean for _ in range(repeats))
+        return {"median_s": times[len(times) // 2], "min_s": times[0], "max_s": times[-1], "repeats": repeats}
+
+    return guarded(run)
 
 
 def peak_rss_delta_mb(method, height, width, threads):
@@ -229,24 +265,26 @@ def print_table(record):
     print(f"DCN 3x3, C = O = {CHANNELS}, B = 1, {record['threads']} threads, torch {record['machine']['torch']}, "
           f"{record['machine']['cpu']}")
     print(f"ours vs grid_sample max |diff|: {record['ours_vs_grid_sample_max_abs_diff']:.2e}\n")
-    print(f"{'forward':<16}{'size':>10}{'median ms':>12}{'IQR ms':>10}{'x conv2d':>10}{'peak MB':>10}")
+    print(f"{'forward':<16}{'size':>10}{'median ms':>12}{'IQR ms':>10}{'x conv2d':>10}{'peak MB':>10}{'foreign':>9}")
     floor = {tuple(r["size"]): r["median_s"] for r in record["forward"] if r["method"] == "conv2d"}
     for row in record["forward"]:
         size = tuple(row["size"])
         peak = f"{row['peak_rss_delta_mb']:.0f}" if "peak_rss_delta_mb" in row else "-"
         print(f"{row['method']:<16}{size[0]:>5}x{size[1]:<4}{row['median_s'] * 1e3:>12.1f}"
-              f"{row['iqr_s'] * 1e3:>10.1f}{row['median_s'] / floor[size]:>10.2f}{peak:>10}")
-    print(f"\n{'fwd + bwd':<16}{'size':>10}{'median ms':>12}{'IQR ms':>10}")
+              f"{row['iqr_s'] * 1e3:>10.1f}{row['median_s'] / floor[size]:>10.2f}{peak:>10}"
+              f"{row['foreign_cpu_share']:>9.2f}")
+    print(f"\n{'fwd + bwd':<16}{'size':>10}{'median ms':>12}{'IQR ms':>10}{'foreign':>9}")
     for row in record["forward_backward"]:
         size = tuple(row["size"])
-        print(f"{row['method']:<16}{size[0]:>5}x{size[1]:<4}{row['median_s'] * 1e3:>12.1f}{row['iqr_s'] * 1e3:>10.1f}")
+        print(f"{row['method']:<16}{size[0]:>5}x{size[1]:<4}{row['median_s'] * 1e3:>12.1f}{row['iqr_s'] * 1e3:>10.1f}"
+              f"{row['foreign_cpu_share']:>9.2f}")
     total = record.get("transmvsnet_45_calls_v5_512x640")
     if total:
         ours, conv = total["ours"], total["conv2d"]
         print(f"\n45 DCN calls of a V=5 512x640 forward (median of {ours['repeats']}): ours {ours['median_s']:.2f} s "
               f"(min {ours['min_s']:.2f}), the same 45 F.conv2d {conv['median_s']:.2f} s; official torchvision "
               f"~{total['official_torchvision_quoted_s']:.0f} s (quoted) -> x{total['speedup_vs_official']:.1f}")
-    print(f"load average before / after: {record['machine']['load_average_1_5_15']} / {record['load_average_after']}")
+    print("foreign: share of the CPUs other processes used during the kept measurement")
 
 
 if __name__ == "__main__":

@@ -49,6 +49,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from scipy.ndimage import map_coordinates  # noqa: E402
 
+from _common import machine_record, measure_interleaved  # noqa: E402
 from geomvs.fusion import FusionView, fuse_depth_maps, fuse_views, write_ply  # noqa: E402
 from geomvs.io import read_pfm, write_pfm  # noqa: E402
 from geomvs.synthetic import random_scene, render, ring_cameras  # noqa: E402
@@ -167,31 +168,6 @@ def numpy_official_dynamic(
 # --- measurement ------------------------------------------------------------------------------------
 
 
-def measure(fns: dict, repeats: int) -> dict:
-    """Warm-up once, then ``repeats`` round-robin runs; wall-clock and process CPU time."""
-    results = {}
-    for fn in fns.values():
-        fn()
-    wall = {name: [] for name in fns}
-    cpu = {name: [] for name in fns}
-    for _ in range(repeats):
-        for name, fn in fns.items():
-            t0, c0 = time.perf_counter(), time.process_time()
-            fn()
-            wall[name].append(time.perf_counter() - t0)
-            cpu[name].append(time.process_time() - c0)
-    for name in fns:
-        q = statistics.quantiles(wall[name], n=4) if repeats >= 2 else [wall[name][0]] * 3
-        results[name] = {
-            "median_s": statistics.median(wall[name]),
-            "iqr_s": q[2] - q[0],
-            "min_s": min(wall[name]),
-            "cpu_median_s": statistics.median(cpu[name]),
-            "runs": repeats,
-        }
-    return results
-
-
 def bench_dynamic(num_views: int, height: int, width: int, repeats: int, workdir: Path) -> dict:
     rig = ring_cameras(num_views, height=height, width=width)
     rendering = render(random_scene(0), *rig, return_normals=False)
@@ -230,7 +206,7 @@ def bench_dynamic(num_views: int, height: int, width: int, repeats: int, workdir
         finally:
             torch.set_num_threads(threads)
 
-    timings = measure({"geomvs": ours, "geomvs_1_thread": ours_one_thread, "numpy_official": official}, repeats)
+    timings = measure_interleaved({"geomvs": ours, "geomvs_1_thread": ours_one_thread, "numpy_official": official}, repeats)
     ours_points = np.asarray(read_ply_points(workdir / "geomvs.ply"))
     theirs = np.fromfile(
         workdir / "official.ply",
@@ -368,14 +344,7 @@ def main() -> None:
     record = {
         "benchmark": "fusion",
         "quick": args.quick,
-        "machine": {
-            "platform": platform.platform(),
-            "processor": platform.processor() or platform.machine(),
-            "cpu_count": os.cpu_count(),
-            "load_average_1min_before_after": [load_before, os.getloadavg()[0]],
-        },
-        "python": platform.python_version(),
-        "torch": torch.__version__,
+        "machine": machine_record(load_before),
         "numpy": np.__version__,
         "threads": args.threads,
         "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),

@@ -35,6 +35,7 @@ import torch.nn.functional as F
 from kornia.geometry.depth import DepthWarper
 
 import geomvs
+from _common import machine_record, measure_interleaved
 
 FULL_CONFIGS = [
     {"B": 1, "C": 8, "D": 8, "H": 512, "W": 640},
@@ -115,36 +116,6 @@ def kornia_warp(
     return torch.stack([warper(depths[:, d : d + 1], src_features) for d in range(depths.shape[1])], dim=2)
 
 
-def measure_interleaved(fns: dict, repeats: int) -> dict:
-    """Median and spread of ``repeats`` single runs of each function, after one warm-up call each.
-
-    The functions run round-robin (one run of each per round), so a change of load on the machine during the
-    benchmark hits all of them alike. Wall time by ``time.perf_counter``; CPU time of the whole process (all
-    threads) by ``time.process_time``, which other jobs competing for the cores do not inflate.
-    """
-    for fn in fns.values():
-        fn()
-    wall: dict[str, list[float]] = {name: [] for name in fns}
-    cpu: dict[str, list[float]] = {name: [] for name in fns}
-    for _ in range(repeats):
-        for name, fn in fns.items():
-            cpu_start, wall_start = time.process_time(), time.perf_counter()
-            fn()
-            wall[name].append(time.perf_counter() - wall_start)
-            cpu[name].append(time.process_time() - cpu_start)
-    stats = {}
-    for name, runs in wall.items():
-        quartiles = statistics.quantiles(runs, n=4)
-        stats[name] = {
-            "median_s": statistics.median(runs),
-            "iqr_s": quartiles[2] - quartiles[0],
-            "min_s": min(runs),
-            "runs": len(runs),
-            "cpu_median_s": statistics.median(cpu[name]),
-        }
-    return stats
-
-
 def run_config(config: dict, repeats: int, threads: int) -> dict:
     batch, channels, num_depths, height, width = (config[k] for k in ("B", "C", "D", "H", "W"))
     torch.manual_seed(0)
@@ -222,14 +193,7 @@ def main() -> None:
     record = {
         "benchmark": "warping",
         "quick": args.quick,
-        "machine": {
-            "platform": platform.platform(),
-            "processor": platform.processor() or platform.machine(),
-            "cpu_count": os.cpu_count(),
-            "load_average_1min_before_after": [load_before, os.getloadavg()[0]],
-        },
-        "python": platform.python_version(),
-        "torch": torch.__version__,
+        "machine": machine_record(load_before),
         "kornia": kornia.__version__,
         "threads": args.threads,
         "env": {name: os.environ.get(name) for name in ("OMP_NUM_THREADS", "THP_MEM_ALLOC_ENABLE")},

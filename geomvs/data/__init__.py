@@ -14,12 +14,23 @@ Each sample is a dict in the official TransMVSNet layout, so the official traini
 
 Layouts: :class:`DTUTrainDataset`, :class:`DTUTestDataset`, :class:`BlendedMVSDataset`,
 :class:`TanksAndTemplesDataset`, :class:`MVSNetFolderDataset` (any ``images/ cams/ pair.txt``
-folder). :func:`write_synthetic_dtu` writes procedural scenes in the DTU layouts with exact ground
+folder); :func:`colmap_to_mvsnet` turns a COLMAP text model of users' own photos into such a
+folder. :func:`write_synthetic_dtu` writes procedural scenes in the DTU layouts with exact ground
 truth. Missing files raise ``FileNotFoundError`` and malformed ones ``ValueError``, naming the file
 and what was expected; a data set without a valid sample raises ``ValueError`` when it is built.
 """
 
 from geomvs.data.blendedmvs import BlendedMVSDataset
+from geomvs.data.colmap import (
+    ColmapCamera,
+    ColmapImage,
+    ColmapModel,
+    ColmapPoints,
+    colmap_extrinsic,
+    colmap_intrinsics,
+    colmap_to_mvsnet,
+    read_colmap_model,
+)
 from geomvs.data.common import (
     STAGES,
     depth_hypotheses,
@@ -57,4 +68,12 @@ __all__ = [
     "MVSNetFolderDataset",
     "SyntheticDTU",
     "write_synthetic_dtu",
+    "ColmapCamera",
+    "ColmapImage",
+    "ColmapModel",
+    "ColmapPoints",
+    "colmap_extrinsic",
+    "colmap_intrinsics",
+    "colmap_to_mvsnet",
+    "read_colmap_model",
 ]

@@ -1,0 +1,557 @@
+"""COLMAP text models of users' own photos, read and converted to an MVSNet-layout folder.
+
+A COLMAP sparse model in text form (``cameras.txt``, ``images.txt``, ``points3D.txt``; convert a
+binary model with ``colmap model_converter --output_type TXT``) becomes the folder that
+:class:`~geomvs.data.MVSNetFolderDataset` reads::
+
+    images/{index:08d}.jpg      index = position of the image after sorting by NAME
+    cams/{index:08d}_cam.txt    world-to-camera extrinsic, K, 'depth_min depth_interval num_depths depth_max'
+    pair.txt                    MVSNet's view selection on the sparse points
+
+Conventions and where they differ from the widely used ``colmap2mvsnet`` script:
+
+- COLMAP's camera frame is OpenCV's (x right, y down, z forward) and ``images.txt`` stores the
+  world-to-camera transform ``x_cam = R(q) x_world + t`` with a unit Hamilton quaternion
+  ``q = (w, x, y, z)``, so the extrinsic is ``[R(q) | t]`` without any axis flip.
+- Pixel convention: COLMAP puts the centre of the top-left pixel at ``(0.5, 0.5)``; geomvs and the
+  MVSNet family at ``(0, 0)``. The same ray therefore has ``u_mvs = u_colmap - 0.5``, i.e.
+  ``cx_mvs = cx_colmap - 0.5`` and ``cy_mvs = cy_colmap - 0.5`` (``half_pixel=True``, the default).
+  ``colmap2mvsnet`` copies ``cx, cy`` unchanged (``half_pixel=False`` reproduces it), which puts
+  every ray half a pixel off: harmless for most uses, but wrong in geomvs's convention.
+- Only distortion-free models map to a pinhole K: PINHOLE ``fx fy cx cy``, SIMPLE_PINHOLE
+  ``f cx cy``, and SIMPLE_RADIAL ``f cx cy k`` / RADIAL ``f cx cy k1 k2`` when their distortion is
+  exactly zero. Anything else must first be undistorted with ``colmap image_undistorter`` (its
+  output model is PINHOLE and its images are the ones to convert).
+- Visibility comes from the tracks of ``points3D.txt`` (COLMAP keeps them consistent with the
+  ``POINT3D_ID`` entries of ``images.txt``, which ``colmap2mvsnet`` reads instead).
+- Depth range per view, as ``colmap2mvsnet``: the z-depths (in that camera) of the sparse points
+  it sees, sorted; ``depth_min = z[int(n * p_lo / 100)] * m_lo`` and ``depth_max =
+  z[int(n * p_hi / 100)] * m_hi`` with percentiles ``(p_lo, p_hi) = (1, 99)`` and margins
+  ``(m_lo, m_hi) = (0.75, 1.25)``; ``depth_interval = (depth_max - depth_min) / (num_depths - 1)``
+  so that ``num_depths`` hypotheses from ``depth_min`` end exactly at ``depth_max``.
+- Images are copied byte for byte when they are 8-bit JPEG; anything else is decoded and written
+  as JPEG (quality 95, no chroma subsampling), because the official loaders read only ``.jpg``.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import os
+from pathlib import Path
+from typing import Iterator, NamedTuple
+
+import numpy as np
+import torch
+from PIL import Image, UnidentifiedImageError
+
+from geomvs.cameras import crop_intrinsics
+from geomvs.io import camera_centers, select_views, view_selection_scores, write_cam_txt, write_pair_txt
+from geomvs.io._atomic import atomic_write_bytes
+
+__all__ = [
+    "ColmapCamera",
+    "ColmapImage",
+    "ColmapPoints",
+    "ColmapModel",
+    "read_colmap_model",
+    "colmap_intrinsics",
+    "colmap_extrinsic",
+    "colmap_to_mvsnet",
+]
+
+_PINHOLE_PARAMS = {"SIMPLE_PINHOLE": 3, "PINHOLE": 4, "SIMPLE_RADIAL": 4, "RADIAL": 5}
+_DISTORTED_MODELS = (
+    "OPENCV",
+    "OPENCV_FISHEYE",
+    "FULL_OPENCV",
+    "FOV",
+    "SIMPLE_RADIAL_FISHEYE",
+    "RADIAL_FISHEYE",
+    "THIN_PRISM_FISHEYE",
+    "RAD_TAN_THIN_PRISM_FISHEYE",
+)
+_UNDISTORT_HINT = "undistort the model first with `colmap image_undistorter` (its output model is PINHOLE)"
+_JPEG_QUALITY = 95
+_EIGHT_BIT_MODES = ("1", "L", "LA", "P", "PA", "RGB", "RGBA", "RGBX", "CMYK", "YCbCr")
+
+
+class ColmapCamera(NamedTuple):
+    """One line of ``cameras.txt`` (a distortion-free model, see the module docstring).
+
+    Attributes:
+        camera_id: CAMERA_ID.
+        model: the model name, e.g. ``"PINHOLE"``.
+        width: image width in pixels.
+        height: image height in pixels.
+        params: the model's parameters in file order (COLMAP's half-pixel convention).
+    """
+
+    camera_id: int
+    model: str
+    width: int
+    height: int
+    params: tuple[float, ...]
+
+
+class ColmapImage(NamedTuple):
+    """One image of ``images.txt`` (its two lines).
+
+    Attributes:
+        image_id: IMAGE_ID.
+        qvec: shape `(4,)` float64: the world-to-camera rotation as a quaternion ``(w, x, y, z)``.
+        tvec: shape `(3,)` float64: the world-to-camera translation.
+        camera_id: CAMERA_ID of its camera.
+        name: the image file, relative to the image folder.
+        xys: shape `(N, 2)` float64: the 2D keypoints, COLMAP pixel convention.
+        point3d_ids: shape `(N,)` int64: the 3D point of each keypoint, -1 for none.
+    """
+
+    image_id: int
+    qvec: np.ndarray
+    tvec: np.ndarray
+    camera_id: int
+    name: str
+    xys: np.ndarray
+    point3d_ids: np.ndarray
+
+
+class ColmapPoints(NamedTuple):
+    """All of ``points3D.txt``, as arrays; the tracks are flattened to one row per observation.
+
+    Attributes:
+        point3d_ids: shape `(P,)` int64: POINT3D_ID of each point.
+        xyz: shape `(P, 3)` float64: world coordinates.
+        rgb: shape `(P, 3)` uint8: colours.
+        error: shape `(P,)` float64: mean reprojection error, pixels.
+        track_point: shape `(T,)` int64: the row (in ``xyz``) of each observation's point.
+        track_image: shape `(T,)` int64: the IMAGE_ID of each observation.
+        track_point2d: shape `(T,)` int64: the index of the observation's keypoint in that image.
+    """
+
+    point3d_ids: np.ndarray
+    xyz: np.ndarray
+    rgb: np.ndarray
+    error: np.ndarray
+    track_point: np.ndarray
+    track_image: np.ndarray
+    track_point2d: np.ndarray
+
+
+class ColmapModel(NamedTuple):
+    """A COLMAP sparse model.
+
+    Attributes:
+        cameras: CAMERA_ID -> camera.
+        images: IMAGE_ID -> image, in file order.
+        points: the 3D points and their tracks.
+    """
+
+    cameras: dict[int, ColmapCamera]
+    images: dict[int, ColmapImage]
+    points: ColmapPoints
+
+
+def read_colmap_model(folder: str | os.PathLike) -> ColmapModel:
+    """Read a COLMAP text model (``cameras.txt``, ``images.txt``, ``points3D.txt``).
+
+    Args:
+        folder: the model folder, e.g. ``sparse/0`` or the ``sparse`` folder that
+            ``colmap image_undistorter`` writes.
+
+    Returns:
+        The :class:`ColmapModel`.
+
+    Raises:
+        FileNotFoundError: naming a missing file (and the conversion command if a binary model is there).
+        ValueError: naming the file and line, for malformed numbers or lines, an unknown camera
+            model, a camera with lens distortion, duplicate ids, or an unknown CAMERA_ID / IMAGE_ID.
+    """
+    return _read_model(Path(folder))[0]
+
+
+def colmap_intrinsics(camera: ColmapCamera, *, half_pixel: bool = True) -> np.ndarray:
+    """The pinhole K of a distortion-free COLMAP camera.
+
+    Args:
+        camera: a camera of :func:`read_colmap_model`.
+        half_pixel: move the principal point by -0.5 pixel from COLMAP's convention (top-left pixel
+            centre at ``(0.5, 0.5)``) to geomvs's and MVSNet's (at ``(0, 0)``); False keeps COLMAP's
+            numbers, as the ``colmap2mvsnet`` script does.
+
+    Returns:
+        shape `(3, 3)` float64.
+
+    Raises:
+        ValueError: for a model other than the four distortion-free ones.
+
+    >>> colmap_intrinsics(ColmapCamera(1, "SIMPLE_PINHOLE", 64, 48, (50.0, 32.0, 24.0))).tolist()
+    [[50.0, 0.0, 31.5], [0.0, 50.0, 23.5], [0.0, 0.0, 1.0]]
+    """
+    p = camera.params
+    if camera.model == "PINHOLE":
+        fx, fy, cx, cy = p[:4]
+    elif camera.model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL"):
+        fx, fy, cx, cy = p[0], p[0], p[1], p[2]
+    else:
+        raise ValueError(f"camera {camera.camera_id}: expected a distortion-free model, got {camera.model}")
+    k = torch.tensor([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    if half_pixel:
+        # The integer-centre frame is COLMAP's with its origin moved to the centre of pixel (0, 0).
+        k = crop_intrinsics(k, 0.5, 0.5)
+    return k.numpy()
+
+
+def colmap_extrinsic(image: ColmapImage) -> np.ndarray:
+    """The world-to-camera 4x4 ``[R(q) | t]`` of an image (the quaternion is normalised first).
+
+    Args:
+        image: an image of :func:`read_colmap_model`.
+
+    Returns:
+        shape `(4, 4)` float64.
+
+    Raises:
+        ValueError: for a zero or non-finite quaternion.
+
+    >>> colmap_extrinsic(ColmapImage(1, np.array([1.0, 0, 0, 0]), np.zeros(3), 1, "a.jpg",
+    ...                              np.zeros((0, 2)), np.zeros(0, np.int64))).tolist()[0]
+    [1.0, 0.0, 0.0, 0.0]
+    """
+    qvec = np.asarray(image.qvec, dtype=np.float64)
+    norm = np.linalg.norm(qvec)
+    if not (math.isfinite(norm) and norm > 0):
+        raise ValueError(f"image {image.image_id}: expected a non-zero finite quaternion (w, x, y, z), got {qvec}")
+    w, x, y, z = qvec / norm
+    extrinsic = np.eye(4)
+    extrinsic[:3, :3] = [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ]
+    extrinsic[:3, 3] = image.tvec
+    return extrinsic
+
+
+def colmap_to_mvsnet(
+    model_dir: str | os.PathLike,
+    image_dir: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    *,
+    num_depths: int = 192,
+    num_src: int = 10,
+    half_pixel: bool = True,
+    depth_percentiles: tuple[float, float] = (1.0, 99.0),
+    depth_margins: tuple[float, float] = (0.75, 1.25),
+) -> Path:
+    """Convert a COLMAP text model and its images into an MVSNet-layout scene folder.
+
+    Everything is read and checked before anything is written; each file is written atomically.
+
+    Args:
+        model_dir: the COLMAP text model folder (see :func:`read_colmap_model`).
+        image_dir: the folder the images' NAMEs are relative to (after ``image_undistorter``:
+            its ``images`` folder).
+        out_dir: the scene folder to write (created if needed).
+        num_depths: the ``num_depths`` of every depth line.
+        num_src: the most source views per reference view in ``pair.txt``.
+        half_pixel: convert the principal point to integer pixel centres (see :func:`colmap_intrinsics`).
+        depth_percentiles: ``(p_lo, p_hi)`` in ``[0, 100]``: the robust nearest and farthest sparse depth.
+        depth_margins: ``(m_lo, m_hi)``: factors applied to them (see the module docstring).
+
+    Returns:
+        ``out_dir`` as a :class:`~pathlib.Path`.
+
+    Raises:
+        FileNotFoundError: naming a missing model file or image (with its ``images.txt`` line).
+        ValueError: for a malformed model (see :func:`read_colmap_model`), an image whose size is not
+            its camera's, a model without images, a view that sees no sparse point in front of it
+            (naming it), or bad options.
+    """
+    if isinstance(num_depths, bool) or not isinstance(num_depths, int) or num_depths < 2:
+        raise ValueError(f"num_depths: expected an integer >= 2, got {num_depths!r}")
+    if isinstance(num_src, bool) or not isinstance(num_src, int) or num_src < 1:
+        raise ValueError(f"num_src: expected a positive integer, got {num_src!r}")
+    p_lo, p_hi = (float(p) for p in depth_percentiles)
+    if not 0.0 <= p_lo <= p_hi <= 100.0:
+        raise ValueError(f"depth_percentiles: expected 0 <= p_lo <= p_hi <= 100, got {tuple(depth_percentiles)}")
+    m_lo, m_hi = (float(m) for m in depth_margins)
+    if not (math.isfinite(m_hi) and 0.0 < m_lo <= m_hi):
+        raise ValueError(f"depth_margins: expected finite factors 0 < m_lo <= m_hi, got {tuple(depth_margins)}")
+
+    model_dir, image_dir, out_dir = Path(model_dir), Path(image_dir), Path(out_dir)
+    model, image_lines = _read_model(model_dir)
+    if not model.images:
+        raise ValueError(f"{model_dir / 'images.txt'}: expected at least one image, found none")
+    views = sorted(model.images.values(), key=lambda image: image.name)
+    sources = [
+        _check_image(image_dir / view.name, view, model.cameras[view.camera_id], image_lines[view.image_id])
+        for view in views
+    ]
+    intrinsics = np.stack([colmap_intrinsics(model.cameras[v.camera_id], half_pixel=half_pixel) for v in views])
+    extrinsics = np.stack([colmap_extrinsic(v) for v in views])
+
+    points = model.points
+    image_ids = np.array([v.image_id for v in views], dtype=np.int64)
+    order = np.argsort(image_ids)
+    # Every track IMAGE_ID was checked against images.txt when it was read.
+    track_view = order[np.searchsorted(image_ids[order], points.track_image)]
+    by_point = np.argsort(points.track_point, kind="stable")
+    counts = np.bincount(points.track_point, minlength=len(points.xyz))
+    visibility = np.split(track_view[by_point], np.cumsum(counts)[:-1]) if len(points.xyz) else []
+    scores = view_selection_scores(points.xyz, visibility, camera_centers(extrinsics))
+    pairs = select_views(scores, num_src=num_src)
+
+    by_view = np.argsort(track_view, kind="stable")
+    per_view = np.split(points.track_point[by_view], np.cumsum(np.bincount(track_view, minlength=len(views)))[:-1])
+    depth_lines = []
+    for index, (view, seen) in enumerate(zip(views, per_view)):
+        rows = np.unique(seen)
+        z = np.sort(points.xyz[rows] @ extrinsics[index, 2, :3] + extrinsics[index, 2, 3])
+        z = z[z > 0]
+        if not len(z):
+            raise ValueError(
+                f"{model_dir / 'points3D.txt'}: image {view.name!r} (IMAGE_ID {view.image_id}) sees no sparse "
+                f"point in front of it ({len(rows)} behind), so its depth range is unknown; remove it from the "
+                f"model or reconstruct it with more matches"
+            )
+        lo = z[min(int(len(z) * p_lo / 100.0), len(z) - 1)] * m_lo
+        hi = z[min(int(len(z) * p_hi / 100.0), len(z) - 1)] * m_hi
+        depth_lines.append((float(lo), float((hi - lo) / (num_depths - 1)), num_depths, float(hi)))
+
+    (out_dir / "images").mkdir(parents=True, exist_ok=True)
+    (out_dir / "cams").mkdir(parents=True, exist_ok=True)
+    for index, (path, copy) in enumerate(sources):
+        _write_image(path, out_dir / "images" / f"{index:08d}.jpg", copy)
+        cam_path = out_dir / "cams" / f"{index:08d}_cam.txt"
+        write_cam_txt(cam_path, extrinsics[index], intrinsics[index], depth_lines[index])
+    write_pair_txt(out_dir / "pair.txt", pairs)
+    return out_dir
+
+
+# Reading ------------------------------------------------------------------------------------
+
+
+def _read_model(folder: Path) -> tuple[ColmapModel, dict[int, str]]:
+    """The model and, per IMAGE_ID, ``"images.txt: line N"`` for messages."""
+    paths = {name: folder / f"{name}.txt" for name in ("cameras", "images", "points3D")}
+    for name, path in paths.items():
+        if not path.is_file():
+            hint = ""
+            if (folder / f"{name}.bin").is_file():
+                hint = (
+                    f"; {folder} holds a binary model: convert it with "
+                    f"`colmap model_converter --input_path {folder} --output_path {folder} --output_type TXT`"
+                )
+            raise FileNotFoundError(f"{path}: expected the COLMAP text model file {name}.txt{hint}")
+    cameras = _read_cameras(paths["cameras"])
+    images, lines = _read_images(paths["images"], cameras)
+    points = _read_points(paths["points3D"], images)
+    return ColmapModel(cameras, images, points), lines
+
+
+def _read_text(path: Path) -> list[str]:
+    try:
+        return path.read_text(encoding="utf-8-sig").splitlines()
+    except UnicodeDecodeError as error:
+        raise ValueError(f"{path}: expected a UTF-8 text file, could not decode it: {error}") from None
+
+
+def _content(lines: list[str]) -> Iterator[tuple[int, str]]:
+    """(1-based line number, stripped text) of the lines that are neither blank nor comments."""
+    for no, line in enumerate(lines, start=1):
+        text = line.strip()
+        if text and not text.startswith("#"):
+            yield no, text
+
+
+def _int(path: Path, no: int, token: str, what: str) -> int:
+    try:
+        return int(token)
+    except ValueError:
+        raise ValueError(f"{path}: line {no}: expected {what} as an integer, got {token!r}") from None
+
+
+def _floats(path: Path, no: int, tokens: list[str], what: str) -> list[float]:
+    values = []
+    for token in tokens:
+        # Only the offending token goes into the message: a keypoint line can hold thousands.
+        try:
+            value = float(token)
+        except ValueError:
+            raise ValueError(f"{path}: line {no}: expected numbers ({what}), got {token!r}") from None
+        if not math.isfinite(value):
+            raise ValueError(f"{path}: line {no}: expected finite numbers ({what}), got {token!r}")
+        values.append(value)
+    return values
+
+
+def _read_cameras(path: Path) -> dict[int, ColmapCamera]:
+    layout = "'CAMERA_ID MODEL WIDTH HEIGHT PARAMS[]'"
+    cameras: dict[int, ColmapCamera] = {}
+    for no, line in _content(_read_text(path)):
+        tokens = line.split()
+        if len(tokens) < 4:
+            raise ValueError(f"{path}: line {no}: expected {layout}, got {line!r}")
+        camera_id = _int(path, no, tokens[0], "CAMERA_ID")
+        model = tokens[1]
+        width = _int(path, no, tokens[2], "WIDTH")
+        height = _int(path, no, tokens[3], "HEIGHT")
+        if model in _DISTORTED_MODELS:
+            raise ValueError(f"{path}: line {no}: camera model {model} has lens distortion: {_UNDISTORT_HINT}")
+        if model not in _PINHOLE_PARAMS:
+            known = ", ".join(_PINHOLE_PARAMS)
+            raise ValueError(f"{path}: line {no}: unknown camera model {model!r}; expected one of {known}")
+        count = _PINHOLE_PARAMS[model]
+        if len(tokens) - 4 != count:
+            raise ValueError(
+                f"{path}: line {no}: camera model {model} expects {count} parameters, got {len(tokens) - 4}: {line!r}"
+            )
+        params = tuple(_floats(path, no, tokens[4:], f"the {model} parameters"))
+        if model in ("SIMPLE_RADIAL", "RADIAL") and any(params[3:]):
+            raise ValueError(
+                f"{path}: line {no}: camera {camera_id} ({model}) has non-zero radial distortion "
+                f"{list(params[3:])}: {_UNDISTORT_HINT}"
+            )
+        focals = params[:2] if model == "PINHOLE" else params[:1]
+        if width < 1 or height < 1 or min(focals) <= 0:
+            raise ValueError(f"{path}: line {no}: expected a positive size and focal length, got {line!r}")
+        if camera_id in cameras:
+            raise ValueError(f"{path}: line {no}: CAMERA_ID {camera_id} appears a second time")
+        cameras[camera_id] = ColmapCamera(camera_id, model, width, height, params)
+    return cameras
+
+
+def _read_images(path: Path, cameras: dict[int, ColmapCamera]) -> tuple[dict[int, ColmapImage], dict[int, str]]:
+    layout = "'IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME'"
+    lines = _read_text(path)
+    images: dict[int, ColmapImage] = {}
+    where: dict[int, str] = {}
+    names: dict[str, int] = {}
+    i = 0
+    while i < len(lines):
+        no, line = i + 1, lines[i].strip()
+        i += 1
+        if not line or line.startswith("#"):
+            continue
+        # NAME is the rest of the line, so a file name with spaces survives.
+        tokens = line.split(maxsplit=9)
+        if len(tokens) < 10:
+            raise ValueError(f"{path}: line {no}: expected {layout}, got {line!r}")
+        image_id = _int(path, no, tokens[0], "IMAGE_ID")
+        pose = _floats(path, no, tokens[1:8], "QW QX QY QZ TX TY TZ")
+        camera_id = _int(path, no, tokens[8], "CAMERA_ID")
+        name = tokens[9]
+        if camera_id not in cameras:
+            raise ValueError(
+                f"{path}: line {no}: image {name!r} refers to CAMERA_ID {camera_id}, which cameras.txt does not hold"
+            )
+        if not any(pose[:4]):
+            raise ValueError(f"{path}: line {no}: expected a non-zero quaternion QW QX QY QZ, got {pose[:4]}")
+        if image_id in images:
+            raise ValueError(f"{path}: line {no}: IMAGE_ID {image_id} appears a second time")
+        if name in names:
+            raise ValueError(f"{path}: line {no}: image {name!r} appears a second time (IMAGE_ID {names[name]})")
+        # The keypoint line always follows its header, and may be blank.
+        points_no, points_line = i + 1, (lines[i] if i < len(lines) else "")
+        i += 1
+        xys, ids = _read_points2d(path, points_no, points_line.split())
+        images[image_id] = ColmapImage(
+            image_id, np.array(pose[:4]), np.array(pose[4:]), camera_id, name, xys, ids
+        )
+        where[image_id] = f"{path}: line {no}"
+        names[name] = image_id
+    return images, where
+
+
+def _read_points2d(path: Path, no: int, tokens: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    if len(tokens) % 3:
+        raise ValueError(
+            f"{path}: line {no}: expected POINTS2D[] as (X, Y, POINT3D_ID) triples, got {len(tokens)} numbers "
+            f"(each image takes two lines: its header and its keypoints, which may be blank)"
+        )
+    xys = np.array(_floats(path, no, tokens[0::3] + tokens[1::3], "POINTS2D X, Y")).reshape(2, -1).T
+    ids = np.array([_int(path, no, t, "POINT3D_ID") for t in tokens[2::3]], dtype=np.int64)
+    return np.ascontiguousarray(xys), ids
+
+
+def _read_points(path: Path, images: dict[int, ColmapImage]) -> ColmapPoints:
+    layout = "'POINT3D_ID X Y Z R G B ERROR TRACK[]'"
+    ids, xyz, rgb, error = [], [], [], []
+    track_point, track_image, track_point2d = [], [], []
+    seen: set[int] = set()
+    for no, line in _content(_read_text(path)):
+        tokens = line.split()
+        if len(tokens) < 8 or (len(tokens) - 8) % 2:
+            raise ValueError(
+                f"{path}: line {no}: expected {layout} with TRACK[] as (IMAGE_ID, POINT2D_IDX) pairs, got {line!r}"
+            )
+        point_id = _int(path, no, tokens[0], "POINT3D_ID")
+        position = _floats(path, no, tokens[1:4], "X Y Z")
+        colour = [_int(path, no, t, "R G B") for t in tokens[4:7]]
+        if not all(0 <= c <= 255 for c in colour):
+            raise ValueError(f"{path}: line {no}: expected R G B in 0..255, got {colour}")
+        reprojection = _floats(path, no, tokens[7:8], "ERROR")[0]
+        track = [_int(path, no, t, "TRACK[] IMAGE_ID POINT2D_IDX") for t in tokens[8:]]
+        for image_id, index in zip(track[0::2], track[1::2]):
+            if image_id not in images:
+                raise ValueError(
+                    f"{path}: line {no}: point {point_id} is tracked in IMAGE_ID {image_id}, "
+                    f"which images.txt does not hold"
+                )
+            if index < 0:
+                raise ValueError(f"{path}: line {no}: expected non-negative POINT2D_IDX, got {index}")
+        if point_id in seen:
+            raise ValueError(f"{path}: line {no}: POINT3D_ID {point_id} appears a second time")
+        seen.add(point_id)
+        row = len(ids)
+        ids.append(point_id)
+        xyz.append(position)
+        rgb.append(colour)
+        error.append(reprojection)
+        track_point.extend([row] * (len(track) // 2))
+        track_image.extend(track[0::2])
+        track_point2d.extend(track[1::2])
+    return ColmapPoints(
+        point3d_ids=np.array(ids, dtype=np.int64),
+        xyz=np.array(xyz, dtype=np.float64).reshape(-1, 3),
+        rgb=np.array(rgb, dtype=np.uint8).reshape(-1, 3),
+        error=np.array(error, dtype=np.float64),
+        track_point=np.array(track_point, dtype=np.int64),
+        track_image=np.array(track_image, dtype=np.int64),
+        track_point2d=np.array(track_point2d, dtype=np.int64),
+    )
+
+
+# Images -------------------------------------------------------------------------------------
+
+
+def _check_image(path: Path, image: ColmapImage, camera: ColmapCamera, where: str) -> tuple[Path, bool]:
+    """``(path, copy)``: the image exists and has its camera's size; ``copy`` if it can be copied as is."""
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"{path}: expected the image {image.name!r} (IMAGE_ID {image.image_id}, {where}); the file does not exist"
+        )
+    try:
+        with Image.open(path) as pixels:
+            size, mode, kind = pixels.size, pixels.mode, pixels.format
+    except (OSError, UnidentifiedImageError) as error:
+        raise ValueError(f"{path}: expected an image file, could not decode it: {error}") from None
+    if size != (camera.width, camera.height):
+        raise ValueError(
+            f"{path}: expected a {camera.width}x{camera.height} image (camera {camera.camera_id} of the model), "
+            f"got {size[0]}x{size[1]}: convert the images the model was reconstructed or undistorted from"
+        )
+    if mode not in _EIGHT_BIT_MODES:
+        raise ValueError(f"{path}: expected an 8-bit image, got Pillow mode {mode!r}")
+    return path, kind == "JPEG" and mode in ("RGB", "L")
+
+
+def _write_image(source: Path, target: Path, copy: bool) -> None:
+    if copy:
+        atomic_write_bytes(target, source.read_bytes())
+        return
+    buffer = io.BytesIO()
+    with Image.open(source) as pixels:
+        pixels.convert("RGB").save(buffer, format="JPEG", quality=_JPEG_QUALITY, subsampling=0)
+    atomic_write_bytes(target, buffer.getvalue())
