@@ -3,15 +3,15 @@
 One DCN with C = O = 32 and a 3x3 kernel on 128x160, 256x320 and 512x640 inputs (the three FeatureNet
 stages of a 512x640 image), against:
 
-- ``conv2d``: ``F.conv2d`` of the same size (oneDNN direct convolution): the floor of any DCN;
+- ``conv2d``: ``F.conv2d`` of the same size (oneDNN direct convolution), the floor of any DCN;
 - ``im2col``: ``F.unfold`` + one GEMM, the same convolution done the way a columns-based DCN has to;
 - ``grid_sample``: the naive-but-vectorised DCN, one ``F.grid_sample`` over all taps per chunk, times
   the mask, then the GEMM (written here, as the alternative to beat);
 - ``ours, 1 chunk``: ``modulated_deform_conv2d`` with every output row in one chunk (no memory bound).
 
-It also times (median of 5 runs) the 45 DCN calls of a V = 5, 512x640 TransMVSNet forward (3 per stage per view, the last
-of each stage with 32 / 16 / 8 output channels), to compare with the official torchvision CPU kernel,
-which takes about 33 s for them on the 2-core development machine (quoted, not measured here: torchvision
+It also times (median of 5 runs) the 45 DCN calls of a V = 5, 512x640 TransMVSNet forward (3 per stage
+per view, the last of each stage with 32 / 16 / 8 output channels), to compare with the official
+torchvision CPU kernel, which takes about 33 s for them on the 2-core development machine (quoted, not measured here: torchvision
 is no dependency). Forward + backward is timed for ``ours`` and ``conv2d``.
 
 Times are medians over ``torch.utils.benchmark`` blocks after warm-up, retaken (up to 6 times) while other
@@ -153,7 +153,7 @@ def measure_repeats(fn, threads, repeats):
 
 
 def peak_rss_delta_mb(method, height, width, threads):
-    """Run one call in a fresh interpreter; its peak RSS above the RSS before the call (MB, Linux)."""
+    """Peak RSS of a second call in a fresh interpreter above its RSS before that call (MB, Linux)."""
     cmd = [sys.executable, __file__, "--_peak", method, str(height), str(width), "--threads", str(threads)]
     done = subprocess.run(cmd, capture_output=True, text=True, check=True)
     return json.loads(done.stdout.strip().splitlines()[-1])["peak_rss_delta_mb"]
@@ -167,6 +167,7 @@ def _rss_kib(field):
 def _peak_child(method, height, width):
     with torch.no_grad():
         fn = make_call(method, make_inputs(height, width))
+        fn()  # warm-up: one-time allocations (thread pools, BLAS buffers) are not the op's
         with open("/proc/self/clear_refs", "w") as f:
             f.write("5")  # reset the peak RSS (VmHWM) to the current RSS
         before = _rss_kib("VmRSS")

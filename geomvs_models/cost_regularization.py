@@ -20,7 +20,8 @@ class ConvBnReLU3d(nn.Module):
         self.bn = nn.BatchNorm3d(out_channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.relu(self.bn(self.conv(x)))
+        # In place: BatchNorm's backward needs its input, not its output, so this saves a volume.
+        return self.bn(self.conv(x)).relu_()
 
 
 class DeconvBnReLU3d(nn.Module):
@@ -34,7 +35,8 @@ class DeconvBnReLU3d(nn.Module):
         self.bn = nn.BatchNorm3d(out_channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.relu(self.bn(self.conv(x)))
+        # In place: BatchNorm's backward needs its input, not its output, so this saves a volume.
+        return self.bn(self.conv(x)).relu_()
 
 
 class CostRegNet(nn.Module):

@@ -296,15 +296,12 @@ class TransMVSNet(nn.Module):
     def _features(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """FPN features of every view, each `(B, V, C_s, h_s, w_s)`.
 
-        In training every view runs separately, so BatchNorm sees the batches the official code gives it;
-        in evaluation all views run as one batch (same result, faster).
+        Views run one at a time, as in the official code: BatchNorm sees the batches it was trained with,
+        and only one view's full-resolution intermediates are alive at once (a batch of all views would
+        hold V times as much memory at 512x640 for no speed gain on CPU).
         """
-        batch, views = images.shape[:2]
-        if self.training:
-            per_view = [self.feature(images[:, view]) for view in range(views)]
-            return tuple(torch.stack(level, dim=1) for level in zip(*per_view))
-        pyramid = self.feature(images.flatten(0, 1))
-        return tuple(level.unflatten(0, (batch, views)) for level in pyramid)
+        per_view = [self.feature(images[:, view]) for view in range(images.shape[1])]
+        return tuple(torch.stack(level, dim=1) for level in zip(*per_view))
 
 
 def transmvsnet_dtu(**overrides) -> TransMVSNet:
