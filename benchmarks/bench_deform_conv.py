@@ -14,8 +14,8 @@ per view, the last of each stage with 32 / 16 / 8 output channels), to compare w
 torchvision CPU kernel, which takes about 33 s for them on the 2-core development machine (quoted, not measured here: torchvision
 is no dependency). Forward + backward is timed for ``ours`` and ``conv2d``.
 
-Times are medians over ``torch.utils.benchmark`` blocks after warm-up, retaken (up to 6 times) while other
-processes used more than 10% of the CPUs meanwhile; the peak memory is the peak RSS of a fresh subprocess
+Times are medians over ``torch.utils.benchmark`` blocks after warm-up, retaken (up to 8 times, after waiting
+for the machine to go idle) while other processes used more than 10% of the CPUs meanwhile; the peak memory is the peak RSS of a fresh subprocess
 during one call above its RSS before it. Writes ``benchmarks/results/deform_conv.json``::
 
     python benchmarks/bench_deform_conv.py            # about 2 minutes on 2 idle cores
@@ -109,11 +109,22 @@ def _cpu_seconds():
     return busy, own.user + own.system
 
 
-def guarded(run, max_tries=6, max_foreign=0.1):
+def _wait_until_idle(max_wait_s=300.0, quiet_s=3):
+    """Sleep until the CPUs have been idle for ``quiet_s`` consecutive seconds (or give up)."""
+    deadline, quiet = time.monotonic() + max_wait_s, 0
+    while quiet < quiet_s and time.monotonic() < deadline:
+        busy0, _ = _cpu_seconds()
+        time.sleep(1.0)
+        busy1, _ = _cpu_seconds()
+        quiet = quiet + 1 if (busy1 - busy0) / os.cpu_count() < 0.05 else 0
+
+
+def guarded(run, max_tries=8, max_foreign=0.1):
     """Repeat ``run()`` while other processes took more than ``max_foreign`` of the CPUs meanwhile.
 
     On a shared machine a busy neighbour slows every OpenMP barrier by a scheduler time slice, which
-    would otherwise be measured as our cost. The record keeps the foreign share of the kept try.
+    would otherwise be measured as our cost. Between tries it waits for the machine to go idle. The
+    record keeps the foreign share of the kept try.
     """
     for _ in range(max_tries):
         busy0, own0 = _cpu_seconds()
@@ -124,6 +135,7 @@ def guarded(run, max_tries=6, max_foreign=0.1):
         foreign = max(0.0, (busy1 - busy0) - (own1 - own0)) / (wall * os.cpu_count())
         if foreign <= max_foreign:
             break
+        _wait_until_idle()
     return result | {"foreign_cpu_share": round(foreign, 3)}
 
 

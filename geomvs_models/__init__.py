@@ -1,11 +1,21 @@
 """geomvs_models: TransMVSNet built on the geomvs geometry layer.
 
+Every part is its own module and usable alone: ``deform_conv`` (DCNv2 in PyTorch), ``feature_net``
+(FPN + ARF), ``attention`` / ``fmt`` (linear attention, the Feature Matching Transformer and its
+pathway), ``cost_regularization`` (CostRegNet, the per-pixel view-weight net), ``losses`` (focal
+loss), ``checkpoint`` (official checkpoints), ``transmvsnet`` (the model).
+
 >>> model = TransMVSNet()          # the official DTU configuration
 >>> sorted(model.state_dict())[:1]
 ['DepthNet.pixel_wise_net.conv0.bn.bias']
 """
 
+from geomvs_models.attention import ATTENTIONS, linear_attention, linear_attention_einsum, softmax_attention
 from geomvs_models.checkpoint import convert_checkpoint, load_checkpoint
+from geomvs_models.cost_regularization import CostRegNet, PixelwiseNet
+from geomvs_models.deform_conv import DeformConv2d, modulated_deform_conv2d
+from geomvs_models.feature_net import FeatureNet, FeaturePyramid
+from geomvs_models.fmt import FMT, FMTFeatures, FMTWithPathway
 from geomvs_models.losses import focal_loss, transmvsnet_loss
 from geomvs_models.transmvsnet import (
     StageOutput,
@@ -17,6 +27,19 @@ from geomvs_models.transmvsnet import (
 )
 
 __all__ = [
+    "ATTENTIONS",
+    "linear_attention",
+    "linear_attention_einsum",
+    "softmax_attention",
+    "CostRegNet",
+    "PixelwiseNet",
+    "DeformConv2d",
+    "modulated_deform_conv2d",
+    "FeatureNet",
+    "FeaturePyramid",
+    "FMT",
+    "FMTFeatures",
+    "FMTWithPathway",
     "convert_checkpoint",
     "load_checkpoint",
     "focal_loss",
