@@ -4,7 +4,7 @@ A procedural scene (geomvs.synthetic) is rendered from a ring of cameras with ex
 depth is estimated by the weight-free plane sweep (geomvs.plane_sweep), filtered by geometric
 consistency and fused into one coloured point cloud (geomvs.fusion), then scored against the ground
 truth (geomvs.metrics). Everything is written under the output folder: per-view depth and confidence
-PFMs, PNG previews, ``fused.ply``, ``ground_truth.ply`` and ``scores.json``.
+PFMs, PNG previews (per view, and of the fused cloud), ``fused.ply``, ``ground_truth.ply`` and ``scores.json``.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from geomvs.io._atomic import atomic_write_bytes
 from geomvs.metrics import depth_metrics, dtu_scores
 from geomvs.plane_sweep import plane_sweep_depth
 from geomvs.synthetic import random_scene, render, ring_cameras
-from geomvs.visualize import colorize, save_png
+from geomvs.visualize import colorize, render_points, save_png
 
 __all__ = ["DemoConfig", "run_demo"]
 
@@ -150,6 +150,16 @@ def run_demo(out_dir: str | Path, config: DemoConfig = DemoConfig(), *, progress
         progress=progress,
     )
     write_ply(out / "fused.ply", fused.points, fused.colors)
+    # The fused cloud seen from the first camera and from one half-way round the ring.
+    views_shown = [0, config.num_views // 2]
+    save_png(
+        out / "preview" / "fused_cloud.png",
+        np.concatenate(
+            [render_points(fused.points, fused.colors, rig.intrinsics[v], rig.extrinsics[v], rig.height, rig.width)
+             for v in views_shown],
+            axis=1,
+        ),
+    )
     gt_points = _ground_truth_points(gt_depths, rendering.mask, rig)
     write_ply(out / "ground_truth.ply", gt_points, np.full((len(gt_points), 3), 200, dtype=np.uint8))
 

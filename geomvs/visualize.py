@@ -8,9 +8,10 @@ import imageio.v3 as iio
 import numpy as np
 import torch
 
+from geomvs.cameras import project
 from geomvs.io._atomic import atomic_write_bytes
 
-__all__ = ["colorize", "save_png", "depth_preview"]
+__all__ = ["colorize", "save_png", "depth_preview", "render_points"]
 
 # Anchor colours of a perceptually ordered dark-blue -> green -> yellow map, interpolated linearly.
 _ANCHORS = np.array(
@@ -82,3 +83,40 @@ def depth_preview(
 ) -> None:
     """Save a colour-mapped depth map (see :func:`colorize`) as PNG."""
     save_png(path, colorize(depth, mask=mask, vmin=vmin, vmax=vmax))
+
+
+def render_points(
+    points: np.ndarray | torch.Tensor,
+    colors: np.ndarray | torch.Tensor,
+    intrinsics: torch.Tensor,
+    extrinsics: torch.Tensor,
+    height: int,
+    width: int,
+) -> np.ndarray:
+    """A picture of a coloured point cloud seen by a camera: each pixel shows its nearest point (z-buffer).
+
+    Args:
+        points: shape `(N, 3)`: world points.
+        colors: shape `(N, 3)` uint8.
+        intrinsics: shape `(3, 3)`.
+        extrinsics: shape `(4, 4)`: world-to-camera.
+        height: image height.
+        width: image width.
+
+    Returns:
+        shape `(H, W, 3)` uint8; pixels no point falls on are black.
+    """
+    pts = torch.as_tensor(np.asarray(points) if not isinstance(points, torch.Tensor) else points)
+    rgb = np.asarray(colors.detach().cpu() if isinstance(colors, torch.Tensor) else colors)
+    if pts.ndim != 2 or pts.shape[1] != 3 or rgb.shape != tuple(pts.shape):
+        raise ValueError(f"points, colors: expected two (N, 3) arrays, got {tuple(pts.shape)} and {rgb.shape}")
+    k, e = intrinsics.to(torch.float64), extrinsics.to(torch.float64)
+    uv, z = project(pts.to(torch.float64)[None], k[None], e[None])
+    u, v, z = uv[0, :, 0].round().long(), uv[0, :, 1].round().long(), z[0]
+    keep = (z > 0) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    u, v, z, rgb = u[keep].numpy(), v[keep].numpy(), z[keep].numpy(), rgb[keep.numpy()]
+    # Far to near, so the nearest point of each pixel is written last.
+    order = np.argsort(-z, kind="stable")
+    image = np.zeros((height, width, 3), dtype=np.uint8)
+    image[v[order], u[order]] = rgb[order]
+    return image

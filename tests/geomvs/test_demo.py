@@ -24,5 +24,6 @@ def test_demo_writes_every_output_and_sane_scores(tmp_path, capsys):
     assert depth.shape == (64, 80) and np.isfinite(depth).all()
     cloud = trimesh.load(out / "fused.ply")
     assert len(cloud.vertices) == scores["fused_points"]
-    assert sorted(p.name for p in (out / "preview").iterdir()) == [f"{v:08d}.png" for v in range(4)]
+    previews = sorted(p.name for p in (out / "preview").iterdir())
+    assert previews == [f"{v:08d}.png" for v in range(4)] + ["fused_cloud.png"]
     assert (out / "pair.txt").read_text().startswith("4\n")
