@@ -21,6 +21,7 @@ import torch
 from torch.utils.data import Dataset
 
 from geomvs.data.common import (
+    check_sampling_options,
     _require_file,
     depth_hypotheses,
     make_sample,
@@ -77,10 +78,7 @@ class BlendedMVSDataset(Dataset):
         nviews: int = 4,
         ndepths: int = 192,
     ) -> None:
-        if isinstance(nviews, bool) or not isinstance(nviews, int) or nviews < 1:
-            raise ValueError(f"nviews: expected a positive integer, got {nviews!r}")
-        if isinstance(ndepths, bool) or not isinstance(ndepths, int) or ndepths < 2:
-            raise ValueError(f"ndepths: expected an integer >= 2, got {ndepths!r}")
+        check_sampling_options(nviews, ndepths)
         self.root = Path(root)
         self.nviews, self.ndepths = nviews, ndepths
         self._cameras: dict[tuple[str, int], MVSCamera] = {}

@@ -48,6 +48,7 @@ __all__ = [
     "stage_maps",
     "stage1_from_full",
     "make_sample",
+    "check_sampling_options",
 ]
 
 STAGES = ("stage1", "stage2", "stage3")
@@ -58,6 +59,20 @@ def _require_file(path: Path, what: str) -> Path:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: expected {what}, but the file does not exist")
     return path
+
+
+def check_sampling_options(nviews: int, ndepths: int, interval_scale: float = 1.0) -> None:
+    """Validate the options every loader takes: views per sample, hypotheses, interval scale.
+
+    Raises:
+        ValueError: naming the option and what was expected.
+    """
+    if isinstance(nviews, bool) or not isinstance(nviews, int) or nviews < 1:
+        raise ValueError(f"nviews: expected a positive integer, got {nviews!r}")
+    if isinstance(ndepths, bool) or not isinstance(ndepths, int) or ndepths < 2:
+        raise ValueError(f"ndepths: expected an integer >= 2, got {ndepths!r}")
+    if not interval_scale > 0:
+        raise ValueError(f"interval_scale: expected a positive number, got {interval_scale!r}")
 
 
 def read_image(path: str | os.PathLike) -> np.ndarray:

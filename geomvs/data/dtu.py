@@ -27,6 +27,7 @@ import torch
 from torch.utils.data import Dataset
 
 from geomvs.data.common import (
+    check_sampling_options,
     _require_file,
     depth_hypotheses,
     make_sample,
@@ -113,12 +114,7 @@ class DTUTrainDataset(Dataset):
         lights: Sequence[int] = tuple(range(7)),
         crop_size: tuple[int, int] = (512, 640),
     ) -> None:
-        if isinstance(nviews, bool) or not isinstance(nviews, int) or nviews < 1:
-            raise ValueError(f"nviews: expected a positive integer, got {nviews!r}")
-        if isinstance(ndepths, bool) or not isinstance(ndepths, int) or ndepths < 2:
-            raise ValueError(f"ndepths: expected an integer >= 2, got {ndepths!r}")
-        if not interval_scale > 0:
-            raise ValueError(f"interval_scale: expected a positive number, got {interval_scale!r}")
+        check_sampling_options(nviews, ndepths, interval_scale)
         if len(crop_size) != 2 or any(side % 4 or side < 4 for side in crop_size):
             raise ValueError(f"crop_size: expected (height, width), positive multiples of 4, got {crop_size!r}")
         self.root = Path(root)

@@ -25,6 +25,7 @@ from torch.utils.data import Dataset
 
 from geomvs.cameras import scale_intrinsics
 from geomvs.data.common import (
+    check_sampling_options,
     _require_file,
     depth_hypotheses,
     fit_size,
@@ -121,12 +122,7 @@ class MVSNetFolderDataset(Dataset):
     def _build(
         self, scenes: list[tuple[str, Path]], nviews: int, ndepths: int, interval_scale: float, pad_views: bool
     ) -> None:
-        if isinstance(nviews, bool) or not isinstance(nviews, int) or nviews < 1:
-            raise ValueError(f"nviews: expected a positive integer, got {nviews!r}")
-        if isinstance(ndepths, bool) or not isinstance(ndepths, int) or ndepths < 2:
-            raise ValueError(f"ndepths: expected an integer >= 2, got {ndepths!r}")
-        if not interval_scale > 0:
-            raise ValueError(f"interval_scale: expected a positive number, got {interval_scale!r}")
+        check_sampling_options(nviews, ndepths, interval_scale)
         self.nviews, self.ndepths, self.interval_scale = nviews, ndepths, float(interval_scale)
         self.metas: list[_Meta] = []
         self._cameras: dict[tuple[str, int], MVSCamera] = {}
