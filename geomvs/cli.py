@@ -1,4 +1,5 @@
-"""The ``geomvs`` command line: ``geomvs demo`` runs the main job on the embedded default."""
+"""The ``geomvs`` command line: ``geomvs demo`` runs the main job on the embedded default; ``geomvs evaluate``
+scores reconstructions."""
 
 from __future__ import annotations
 
@@ -27,6 +28,41 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _evaluate(args: argparse.Namespace) -> int:
+    import json
+
+    from geomvs.evaluate import evaluate_depth_folder, evaluate_point_cloud
+    from geomvs.io._atomic import atomic_write_bytes
+
+    if not (args.pred or args.depth_est):
+        raise SystemExit("geomvs evaluate: give --pred/--gt point clouds, --depth-est/--depth-gt folders, or both")
+    summary: dict = {}
+    if args.pred:
+        if not args.gt:
+            raise SystemExit("geomvs evaluate: --pred needs --gt")
+        cloud = evaluate_point_cloud(args.pred, args.gt, max_dist=args.max_dist,
+                                     downsample=args.downsample or None, thresholds=tuple(args.fscore))
+        summary["point_cloud"] = cloud
+        dtu = cloud["dtu"]
+        print(f"point cloud {args.pred}: accuracy {dtu['accuracy']:.4f}, completeness {dtu['completeness']:.4f}, "
+              f"overall {dtu['overall']:.4f} ({dtu['num_pred']} / {dtu['num_gt']} points scored)")
+        for threshold, score in cloud["fscore"].items():
+            print(f"  threshold {threshold:g}: precision {100 * score['precision']:.2f} %, "
+                  f"recall {100 * score['recall']:.2f} %, F-score {100 * score['fscore']:.2f} %")
+    if args.depth_est:
+        if not args.depth_gt:
+            raise SystemExit("geomvs evaluate: --depth-est needs --depth-gt")
+        depth = evaluate_depth_folder(args.depth_est, args.depth_gt, interval=args.interval)
+        summary["depth_maps"] = depth
+        d = depth["depth"]
+        within = "".join(f", within {k:g} intervals {v:.1f} %" for k, v in d["within_interval"].items())
+        print(f"depth maps ({depth['maps']}): MAE {d['mae']:.4f}, RMSE {d['rmse']:.4f}, abs-rel {d['abs_rel']:.5f}"
+              f"{within}")
+    if args.json:
+        atomic_write_bytes(args.json, json.dumps(summary, indent=2, default=float).encode())
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="geomvs", description=__doc__)
     commands = parser.add_subparsers(dest="command", required=True)
@@ -45,6 +81,26 @@ def build_parser() -> argparse.ArgumentParser:
                           default=field.default, help=f"(default: {field.default})")
     demo.add_argument("--quiet", action="store_true", help="no progress bars")
     demo.set_defaults(run=_demo)
+
+    evaluate = commands.add_parser(
+        "evaluate",
+        help="score a point cloud (DTU accuracy/completeness, F-score) and/or depth maps against ground truth",
+        description="Score a reconstruction: a PLY against a ground-truth PLY (DTU-style accuracy, completeness, "
+        "overall, in the clouds' units; precision/recall/F-score at thresholds) and/or a folder of depth PFMs "
+        "against ground-truth PFMs of the same names (ground truth > 0 is valid).",
+    )
+    evaluate.add_argument("--pred", help="reconstructed point cloud (PLY)")
+    evaluate.add_argument("--gt", help="ground-truth point cloud (PLY)")
+    evaluate.add_argument("--max-dist", type=float, default=20.0, help="DTU outlier distance (default: 20)")
+    evaluate.add_argument("--downsample", type=float, default=0.2,
+                          help="DTU minimum spacing of the prediction, 0 to keep all points (default: 0.2)")
+    evaluate.add_argument("--fscore", type=float, nargs="*", default=[], metavar="T",
+                          help="F-score thresholds (Tanks and Temples)")
+    evaluate.add_argument("--depth-est", help="folder of estimated depth maps (*.pfm)")
+    evaluate.add_argument("--depth-gt", help="folder of ground-truth depth maps with the same names")
+    evaluate.add_argument("--interval", type=float, help="depth interval, for the within-k-intervals scores")
+    evaluate.add_argument("--json", help="write the summary here (JSON)")
+    evaluate.set_defaults(run=_evaluate)
     return parser
 
 

@@ -1,0 +1,99 @@
+"""Scoring reconstructions: point clouds against a ground-truth cloud, depth maps against ground-truth depth.
+
+The ``geomvs evaluate`` command calls these. Point clouds are read from PLY files (trimesh), depth maps from
+PFM files matched by file name; results come back as dicts ready for a JSON summary.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+import trimesh
+
+from geomvs.io import read_pfm
+from geomvs.metrics import depth_metrics, dtu_scores, fscore
+
+__all__ = ["read_ply_points", "evaluate_point_cloud", "evaluate_depth_folder"]
+
+
+def read_ply_points(path: str | Path) -> np.ndarray:
+    """The vertices `(N, 3)` float64 of a PLY point cloud or mesh.
+
+    Raises:
+        FileNotFoundError: the file does not exist.
+        ValueError: the file holds no vertices.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: point cloud not found")
+    loaded = trimesh.load(path, process=False)
+    vertices = np.asarray(getattr(loaded, "vertices", np.empty((0, 3))), dtype=np.float64)
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or len(vertices) == 0:
+        raise ValueError(f"{path}: expected a PLY file with vertices, found none")
+    return vertices
+
+
+def evaluate_point_cloud(
+    pred_path: str | Path,
+    gt_path: str | Path,
+    *,
+    max_dist: float = 20.0,
+    downsample: float | None = 0.2,
+    thresholds: tuple[float, ...] = (),
+) -> dict:
+    """DTU accuracy / completeness / overall, and precision / recall / F-score at each threshold.
+
+    Args:
+        pred_path: the reconstruction (PLY).
+        gt_path: the ground-truth cloud (PLY).
+        max_dist: distances beyond this are dropped from the DTU means.
+        downsample: DTU's minimum point spacing for the prediction (None: keep every point).
+        thresholds: Tanks-and-Temples distance thresholds.
+
+    Returns:
+        ``{"dtu": {...}, "fscore": {threshold: {...}}}`` of floats.
+    """
+    pred, gt = read_ply_points(pred_path), read_ply_points(gt_path)
+    result = {"dtu": dtu_scores(pred, gt, max_dist=max_dist, downsample=downsample)._asdict(), "fscore": {}}
+    for threshold in thresholds:
+        result["fscore"][float(threshold)] = fscore(pred, gt, threshold=threshold)._asdict()
+    return result
+
+
+def evaluate_depth_folder(
+    est_dir: str | Path,
+    gt_dir: str | Path,
+    *,
+    interval: float | None = None,
+    thresholds: tuple[float, ...] = (2.0, 4.0, 8.0),
+) -> dict:
+    """Depth metrics over every ``*.pfm`` of ``gt_dir`` that has a namesake in ``est_dir``.
+
+    Ground truth > 0 marks the valid pixels; all maps are pooled.
+
+    Raises:
+        FileNotFoundError: a folder is missing, or an estimate for a ground-truth map is missing.
+        ValueError: no ground-truth map, or mismatched sizes (naming the file).
+    """
+    est_dir, gt_dir = Path(est_dir), Path(gt_dir)
+    for folder in (est_dir, gt_dir):
+        if not folder.is_dir():
+            raise FileNotFoundError(f"{folder}: folder not found")
+    names = sorted(p.name for p in gt_dir.glob("*.pfm"))
+    if not names:
+        raise ValueError(f"{gt_dir}: expected ground-truth depth maps (*.pfm), found none")
+    estimates, truths = [], []
+    for name in names:
+        if not (est_dir / name).is_file():
+            raise FileNotFoundError(f"{est_dir / name}: no estimate for ground truth {gt_dir / name}")
+        est, gt = read_pfm(est_dir / name), read_pfm(gt_dir / name)
+        if est.shape != gt.shape or gt.ndim != 2:
+            raise ValueError(f"{est_dir / name}: expected a single-channel map of shape {gt.shape}, got {est.shape}")
+        estimates.append(torch.from_numpy(np.ascontiguousarray(est)).flatten())
+        truths.append(torch.from_numpy(np.ascontiguousarray(gt)).flatten())
+    # Maps may differ in size (scenes of several resolutions): pool all pixels as one row.
+    est, gt = torch.cat(estimates)[None, None], torch.cat(truths)[None, None]
+    metrics = depth_metrics(est, gt, gt > 0, interval=interval, thresholds=thresholds)
+    return {"depth": metrics._asdict(), "maps": len(names)}

@@ -1,0 +1,64 @@
+"""``geomvs evaluate``: point clouds and depth folders with known answers."""
+
+import json
+
+import numpy as np
+import pytest
+
+from geomvs.cli import main
+from geomvs.evaluate import evaluate_depth_folder, evaluate_point_cloud
+from geomvs.io import write_pfm
+from geomvs.ply import write_ply
+
+
+def _grid(spacing=1.0, n=20):
+    axis = np.arange(n) * spacing
+    x, y = np.meshgrid(axis, axis)
+    return np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)
+
+
+def test_point_cloud_scores_of_a_shifted_grid(tmp_path, capsys):
+    gt = _grid()
+    pred = gt + np.array([0.0, 0.0, 0.3])  # every point 0.3 from its twin, the nearest ground truth
+    write_ply(tmp_path / "gt.ply", gt)
+    write_ply(tmp_path / "pred.ply", pred)
+    result = evaluate_point_cloud(tmp_path / "pred.ply", tmp_path / "gt.ply", downsample=None, thresholds=(0.2, 0.5))
+    assert result["dtu"]["accuracy"] == pytest.approx(0.3, abs=1e-6)
+    assert result["dtu"]["completeness"] == pytest.approx(0.3, abs=1e-6)
+    assert result["fscore"][0.2]["fscore"] == 0.0
+    assert result["fscore"][0.5]["fscore"] == pytest.approx(1.0)
+    code = main(["evaluate", "--pred", str(tmp_path / "pred.ply"), "--gt", str(tmp_path / "gt.ply"),
+                 "--downsample", "0", "--fscore", "0.5", "--json", str(tmp_path / "s.json")])
+    assert code == 0 and "accuracy 0.3000" in capsys.readouterr().out
+    assert json.loads((tmp_path / "s.json").read_text())["point_cloud"]["dtu"]["overall"] == pytest.approx(0.3, abs=1e-6)
+
+
+def test_depth_folder_pools_maps_of_different_sizes(tmp_path):
+    (tmp_path / "est").mkdir()
+    (tmp_path / "gt").mkdir()
+    gt_a, gt_b = np.full((4, 5), 100.0, np.float32), np.full((2, 3), 50.0, np.float32)
+    gt_b[0, 0] = 0  # invalid pixel, ignored
+    write_pfm(tmp_path / "gt" / "a.pfm", gt_a)
+    write_pfm(tmp_path / "gt" / "b.pfm", gt_b)
+    write_pfm(tmp_path / "est" / "a.pfm", gt_a + 1.0)
+    write_pfm(tmp_path / "est" / "b.pfm", gt_b + 3.0)
+    result = evaluate_depth_folder(tmp_path / "est", tmp_path / "gt", interval=2.0)
+    expected = (20 * 1.0 + 5 * 3.0) / 25
+    assert result["maps"] == 2
+    assert result["depth"]["num_valid"] == 25
+    assert result["depth"]["mae"] == pytest.approx(expected)
+    assert result["depth"]["within_interval"][1.0] == pytest.approx(100 * 20 / 25)
+
+
+def test_errors_name_the_missing_file(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nope.ply"):
+        evaluate_point_cloud(tmp_path / "nope.ply", tmp_path / "gt.ply")
+    (tmp_path / "est").mkdir()
+    (tmp_path / "gt").mkdir()
+    with pytest.raises(ValueError, match="found none"):
+        evaluate_depth_folder(tmp_path / "est", tmp_path / "gt")
+    write_pfm(tmp_path / "gt" / "a.pfm", np.ones((2, 2), np.float32))
+    with pytest.raises(FileNotFoundError, match="a.pfm"):
+        evaluate_depth_folder(tmp_path / "est", tmp_path / "gt")
+    with pytest.raises(SystemExit):
+        main(["evaluate"])
