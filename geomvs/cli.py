@@ -7,6 +7,7 @@ import argparse
 import logging
 import sys
 from dataclasses import fields
+from pathlib import Path
 
 __all__ = ["main"]
 
@@ -63,7 +64,51 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _dataset(args: argparse.Namespace):
+    from geomvs import data
+
+    scans = args.scans if args.scans else args.list
+    if not scans:
+        raise SystemExit("geomvs predict: give --scans NAME... or --list FILE")
+    if args.layout == "dtu-test":
+        return data.DTUTestDataset(args.data, scans, nviews=args.nviews, max_h=args.max_h, max_w=args.max_w)
+    if args.layout == "tanks":
+        return data.TanksAndTemplesDataset(args.data, scans, nviews=args.nviews)
+    folders = [str(Path(args.data) / scan) for scan in data.read_name_list(scans)]
+    return data.MVSNetFolderDataset(folders, nviews=args.nviews, max_h=args.max_h, max_w=args.max_w)
+
+
+def _predict(args: argparse.Namespace, estimators: dict) -> int:
+    from geomvs.pipeline import predict_dataset
+
+    if args.estimator not in estimators:
+        raise SystemExit(f"geomvs predict: --estimator must be one of {sorted(estimators)}, got {args.estimator!r}")
+    estimator = estimators[args.estimator](args)
+    folders = predict_dataset(_dataset(args), estimator, args.out, progress=not args.quiet)
+    print(f"wrote depth maps of {len(folders)} scan(s) under {args.out}")
+    return 0
+
+
+def _fuse(args: argparse.Namespace) -> int:
+    from geomvs.pipeline import fuse_output
+
+    options = {"conf_threshold": args.conf_threshold, "min_views": args.min_views}
+    for path in fuse_output(args.out, method=args.method, progress=not args.quiet, **options):
+        print(path)
+    return 0
+
+
+def _plane_sweep(args: argparse.Namespace):
+    from geomvs.pipeline import plane_sweep_estimator
+
+    if args.checkpoint:
+        raise SystemExit("geomvs predict: --checkpoint needs a learned --estimator")
+    return plane_sweep_estimator(num_depths=args.num_depths)
+
+
+def build_parser(estimators: dict | None = None) -> argparse.ArgumentParser:
+    """The command-line parser; ``estimators`` maps ``--estimator`` names to factories taking the args."""
+    estimators = {"plane-sweep": _plane_sweep, **(estimators or {})}
     parser = argparse.ArgumentParser(prog="geomvs", description=__doc__)
     commands = parser.add_subparsers(dest="command", required=True)
 
@@ -101,12 +146,43 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--interval", type=float, help="depth interval, for the within-k-intervals scores")
     evaluate.add_argument("--json", help="write the summary here (JSON)")
     evaluate.set_defaults(run=_evaluate)
+
+    predict = commands.add_parser(
+        "predict",
+        help="estimate the depth of every view of a data set (PFM depth + confidence, PNG previews)",
+        description="Run a depth estimator over a data set in a published layout and write, per scan, "
+        "depth_est/, confidence/, cams/, images/, preview/ and pair.txt (the official TransMVSNet layout).",
+    )
+    predict.add_argument("--data", required=True, help="data set root")
+    predict.add_argument("--layout", choices=["mvsnet", "dtu-test", "tanks"], default="mvsnet",
+                         help="mvsnet: {data}/{scan}/images, cams, pair.txt (default); dtu-test; tanks")
+    predict.add_argument("--scans", nargs="*", help="scan / scene names")
+    predict.add_argument("--list", help="file with one scan name per line")
+    predict.add_argument("--out", required=True, help="output folder")
+    predict.add_argument("--estimator", default="plane-sweep", help=f"one of {sorted(estimators)}")
+    predict.add_argument("--checkpoint", help="model checkpoint for a learned estimator")
+    predict.add_argument("--nviews", type=int, default=5, help="views per sample, reference included")
+    predict.add_argument("--max-h", type=int, default=None, help="resize to fit this height (multiple of 32)")
+    predict.add_argument("--max-w", type=int, default=None, help="resize to fit this width (multiple of 32)")
+    predict.add_argument("--num-depths", type=int, default=128, help="plane-sweep hypotheses")
+    predict.add_argument("--quiet", action="store_true", help="no progress bars")
+    predict.set_defaults(run=lambda args: _predict(args, estimators))
+
+    fuse = commands.add_parser("fuse", help="fuse the depth maps written by predict into one PLY per scan")
+    fuse.add_argument("--out", required=True, help="the folder predict wrote")
+    fuse.add_argument("--method", choices=["geometric", "dynamic"], default="geometric",
+                      help="geometric consistency, or TransMVSNet's dynamic fusion")
+    fuse.add_argument("--conf-threshold", type=float, default=0.3, help="photometric mask (default: 0.3)")
+    fuse.add_argument("--min-views", type=int, default=None, help="consistent source views needed")
+    fuse.add_argument("--quiet", action="store_true", help="no progress bars")
+    fuse.set_defaults(run=_fuse)
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, *, estimators: dict | None = None) -> int:
+    """Entry point; a model package passes its ``estimators`` (see ``geomvs_models.cli``)."""
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    args = build_parser().parse_args(argv)
+    args = build_parser(estimators).parse_args(argv)
     return args.run(args)
 
 

@@ -1,0 +1,155 @@
+"""Depth prediction over a data set and per-scan fusion, in the official TransMVSNet output layout.
+
+``predict`` writes, for every reference view of a scan::
+
+    {out}/{scan}/depth_est/{ref:08d}.pfm      depth at the working resolution
+    {out}/{scan}/confidence/{ref:08d}.pfm     photometric confidence
+    {out}/{scan}/cams/{ref:08d}_cam.txt       the camera of that depth map (K at its resolution)
+    {out}/{scan}/images/{ref:08d}.jpg         the reference image at that resolution
+    {out}/{scan}/preview/{ref:08d}.png        image | depth | confidence, colour-mapped
+    {out}/{scan}/pair.txt                     the view selection used
+
+and ``fuse`` reads that layout back, view by view, into ``{out}/{scan}.ply``. The depth estimator is any
+callable from a batched official-layout sample to ``(depth (B, H, W), confidence (B, H, W))``; this
+module stays free of network code (``geomvs`` never imports ``geomvs_models``).
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Callable, Sequence
+
+import imageio.v3 as iio
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from geomvs.cameras import MultiViewCameras
+from geomvs.fusion import FusedCloud, FusionView, fuse_views
+from geomvs.io import ViewPair, read_cam_txt, read_pair_txt, read_pfm, write_cam_txt, write_pair_txt, write_pfm
+from geomvs.io._atomic import atomic_write_bytes
+from geomvs.plane_sweep import plane_sweep_depth
+from geomvs.ply import write_ply
+from geomvs.visualize import colorize, save_png
+
+__all__ = ["DepthEstimator", "plane_sweep_estimator", "predict_dataset", "fuse_scan", "fuse_output"]
+
+log = logging.getLogger(__name__)
+
+DepthEstimator = Callable[[dict], tuple[torch.Tensor, torch.Tensor]]
+
+
+def plane_sweep_estimator(*, num_depths: int = 128, window: int = 9) -> DepthEstimator:
+    """The weight-free baseline as a :data:`DepthEstimator` (hypotheses span the sample's depth range)."""
+
+    def estimate(batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        images = batch["imgs"]
+        proj = batch["proj_matrices"]["stage3"]
+        cameras = MultiViewCameras.from_proj_matrices(proj, *images.shape[-2:])
+        values = batch["depth_values"]
+        result = plane_sweep_depth(
+            images, cameras, values[:, 0], values[:, -1], num_depths=num_depths, window=window
+        )
+        return result.depth, result.confidence
+
+    return estimate
+
+
+def predict_dataset(
+    dataset: torch.utils.data.Dataset,
+    estimator: DepthEstimator,
+    out_dir: str | Path,
+    *,
+    progress: bool = True,
+) -> list[Path]:
+    """Run ``estimator`` on every sample and write the output layout (see the module docstring).
+
+    Args:
+        dataset: yields official-layout samples (``imgs``, ``proj_matrices``, ``depth_values``,
+            ``filename`` ``"{scan}/{}/{ref:08d}{}"``, ``view_ids``), e.g. the loaders of :mod:`geomvs.data`.
+        estimator: batched sample -> ``(depth, confidence)``, each `(B, H, W)`.
+        out_dir: output folder.
+        progress: show a progress bar.
+
+    Returns:
+        The scan folders written.
+    """
+    out = Path(out_dir)
+    pairs: dict[str, list[ViewPair]] = {}
+    loader = torch.utils.data.DataLoader(dataset, batch_size=1, shuffle=False)
+    for batch in tqdm(loader, desc="predict", unit="view", disable=not progress):
+        with torch.inference_mode():
+            depth, confidence = estimator(batch)
+        filename = batch["filename"][0]
+        scan = filename.split("/")[0]
+        ref = int(batch["view_ids"][0, 0])
+        folder = out / scan
+        for sub in ("depth_est", "confidence", "cams", "images", "preview"):
+            (folder / sub).mkdir(parents=True, exist_ok=True)
+        depth_map, conf_map = depth[0].float().cpu(), confidence[0].float().cpu()
+        write_pfm(out / filename.format("depth_est", ".pfm"), depth_map)
+        write_pfm(out / filename.format("confidence", ".pfm"), conf_map)
+        proj = batch["proj_matrices"]["stage3"][0, 0].double()
+        values = batch["depth_values"][0]
+        interval = float(values[1] - values[0])
+        write_cam_txt(folder / "cams" / f"{ref:08d}_cam.txt", proj[0].numpy(), proj[1, :3, :3].numpy(),
+                      [float(values[0]), interval, len(values), float(values[-1])])
+        image = np.round(batch["imgs"][0, 0].permute(1, 2, 0).numpy() * 255).astype(np.uint8)
+        atomic_write_bytes(folder / "images" / f"{ref:08d}.jpg", iio.imwrite("<bytes>", image, extension=".jpg"))
+        span = {"vmin": float(values[0]), "vmax": float(values[-1])}
+        preview = [image, colorize(depth_map, **span), colorize(conf_map, vmin=0.0, vmax=1.0)]
+        save_png(folder / "preview" / f"{ref:08d}.png", np.concatenate(preview, axis=1))
+        sources = [int(v) for v in batch["view_ids"][0, 1:]]
+        pairs.setdefault(scan, []).append(ViewPair(ref, sources, [1.0] * len(sources)))
+    for scan, entries in pairs.items():
+        write_pair_txt(out / scan / "pair.txt", entries)
+    return [out / scan for scan in pairs]
+
+
+def fuse_scan(scan_dir: str | Path, *, method: str = "geometric", progress: bool = True, **options) -> FusedCloud:
+    """Fuse one scan folder written by :func:`predict_dataset` (view by view, never all in memory).
+
+    Args:
+        scan_dir: ``{out}/{scan}``.
+        method: ``"geometric"`` or ``"dynamic"`` (TransMVSNet's dynamic fusion).
+        progress: show a progress bar.
+        **options: the options of :func:`geomvs.fusion.iter_fused_views` (thresholds, ``min_views``...).
+
+    Returns:
+        The fused :class:`~geomvs.fusion.FusedCloud`.
+    """
+    folder = Path(scan_dir)
+    pairs: Sequence[ViewPair] = read_pair_txt(folder / "pair.txt")
+    predicted = {entry.ref_view for entry in pairs}
+    # Only views with a depth map can serve as sources.
+    usable = [(e.ref_view, [s for s in e.src_views if s in predicted]) for e in pairs]
+
+    def load(view: int) -> FusionView:
+        camera = read_cam_txt(folder / "cams" / f"{view:08d}_cam.txt")
+        image = iio.imread(folder / "images" / f"{view:08d}.jpg")
+        return FusionView(
+            torch.from_numpy(np.ascontiguousarray(read_pfm(folder / "depth_est" / f"{view:08d}.pfm"))),
+            torch.from_numpy(camera.intrinsic).float(),
+            torch.from_numpy(camera.extrinsic).float(),
+            torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1),
+            torch.from_numpy(np.ascontiguousarray(read_pfm(folder / "confidence" / f"{view:08d}.pfm"))),
+        )
+
+    return fuse_views(load, usable, method=method, progress=progress, **options)
+
+
+def fuse_output(out_dir: str | Path, *, method: str = "geometric", progress: bool = True, **options) -> list[Path]:
+    """Fuse every scan folder under ``out_dir`` into ``{out_dir}/{scan}.ply``; returns the PLY paths."""
+    out = Path(out_dir)
+    scans = sorted(p.parent for p in out.glob("*/pair.txt"))
+    if not scans:
+        raise FileNotFoundError(f"{out}: expected scan folders with pair.txt (the output of predict), found none")
+    written = []
+    for scan in scans:
+        cloud = fuse_scan(scan, method=method, progress=progress, **options)
+        path = out / f"{scan.name}.ply"
+        write_ply(path, cloud.points, cloud.colors)
+        log.info("%s: %d points", path, len(cloud.points))
+        written.append(path)
+    return written
