@@ -106,8 +106,10 @@ def _plane_sweep(args: argparse.Namespace):
     return plane_sweep_estimator(num_depths=args.num_depths)
 
 
-def build_parser(estimators: dict | None = None) -> argparse.ArgumentParser:
-    """The command-line parser; ``estimators`` maps ``--estimator`` names to factories taking the args."""
+def build_parser(estimators: dict | None = None, extra_commands=None) -> argparse.ArgumentParser:
+    """The command-line parser; ``estimators`` maps ``--estimator`` names to factories taking the args;
+    ``extra_commands``, if given, is called with the subparsers object to add a model package's commands
+    (each sets ``run`` as its default)."""
     estimators = {"plane-sweep": _plane_sweep, **(estimators or {})}
     parser = argparse.ArgumentParser(prog="geomvs", description=__doc__)
     commands = parser.add_subparsers(dest="command", required=True)
@@ -176,13 +178,15 @@ def build_parser(estimators: dict | None = None) -> argparse.ArgumentParser:
     fuse.add_argument("--min-views", type=int, default=None, help="consistent source views needed")
     fuse.add_argument("--quiet", action="store_true", help="no progress bars")
     fuse.set_defaults(run=_fuse)
+    if extra_commands is not None:
+        extra_commands(commands)
     return parser
 
 
-def main(argv: list[str] | None = None, *, estimators: dict | None = None) -> int:
-    """Entry point; a model package passes its ``estimators`` (see ``geomvs_models.cli``)."""
+def main(argv: list[str] | None = None, *, estimators: dict | None = None, extra_commands=None) -> int:
+    """Entry point; a model package passes its ``estimators`` and ``extra_commands`` (see ``geomvs_models.cli``)."""
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    args = build_parser(estimators).parse_args(argv)
+    args = build_parser(estimators, extra_commands).parse_args(argv)
     return args.run(args)
 
 

@@ -3,7 +3,8 @@
 Every part is its own module and usable alone: ``deform_conv`` (DCNv2 in PyTorch), ``feature_net``
 (FPN + ARF), ``attention`` / ``fmt`` (linear attention, the Feature Matching Transformer and its
 pathway), ``cost_regularization`` (CostRegNet, the per-pixel view-weight net), ``losses`` (focal
-loss), ``checkpoint`` (official checkpoints), ``transmvsnet`` (the model).
+loss), ``checkpoint`` (official checkpoints), ``transmvsnet`` (the model), ``training`` (the train loop
+with atomic checkpoints and exact resume), ``inference`` (the ``geomvs predict`` estimator).
 
 >>> model = TransMVSNet()          # the official DTU configuration
 >>> sorted(model.state_dict())[:1]
@@ -17,6 +18,7 @@ from geomvs_models.deform_conv import DeformConv2d, modulated_deform_conv2d
 from geomvs_models.feature_net import FeatureNet, FeaturePyramid
 from geomvs_models.fmt import FMT, FMTFeatures, FMTWithPathway
 from geomvs_models.losses import focal_loss, transmvsnet_loss
+from geomvs_models.training import TrainConfig, TrainResult, train
 from geomvs_models.transmvsnet import (
     StageOutput,
     TransMVSNet,
@@ -44,6 +46,9 @@ __all__ = [
     "load_checkpoint",
     "focal_loss",
     "transmvsnet_loss",
+    "TrainConfig",
+    "TrainResult",
+    "train",
     "StageOutput",
     "TransMVSNet",
     "TransMVSNetConfig",

@@ -1,0 +1,138 @@
+"""Training loop: loss, log, checkpoints that load strict, and a resumed run equal to an uninterrupted one."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import default_collate
+
+from geomvs.data import DTUTrainDataset, write_synthetic_dtu
+from geomvs_models import TransMVSNet
+from geomvs_models.training import (
+    TrainConfig,
+    loss_curve_image,
+    save_checkpoint_atomic,
+    train,
+    training_step,
+)
+
+CROP = (64, 64)  # the model needs multiples of 32
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory):
+    return write_synthetic_dtu(tmp_path_factory.mktemp("dtu"), scans=(1,), num_views=5, train_size=CROP,
+                               raw_size=(128, 160), num_points=5000)
+
+
+def _config(synthetic, out, **options) -> TrainConfig:
+    defaults = dict(epochs=1, batch_size=1, nviews=3, crop_size=CROP, seed=3, device="cpu", progress=False)
+    return TrainConfig(synthetic.training_root, synthetic.train_list, out, **{**defaults, **options})
+
+
+def _log(path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+def test_training_step_decreases_loss_on_one_sample(synthetic):
+    dataset = DTUTrainDataset(synthetic.training_root, synthetic.train_list, nviews=3, crop_size=CROP)
+    batch = default_collate([dataset[0]])
+    torch.manual_seed(0)
+    model = TransMVSNet()
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    losses = [training_step(model, optimizer, batch) for _ in range(8)]
+    assert all(math.isfinite(loss) for loss in losses)
+    assert losses[-1] < 0.8 * losses[0]
+
+
+def test_train_log_checkpoints_and_curve(synthetic, tmp_path):
+    result = train(_config(synthetic, tmp_path, max_steps=3, save_every_steps=2))
+    assert result.steps == 3
+    entries = _log(result.log)
+    assert [entry["step"] for entry in entries] == [1, 2, 3]
+    assert all(math.isfinite(entry["loss"]) and entry["lr"] == 1e-3 for entry in entries)
+    state = torch.load(result.checkpoint, weights_only=False)
+    assert set(state) == {"model", "optimizer", "scheduler", "epoch", "step", "rng"}
+    assert state["step"] == 3 and set(state["rng"]) == {"torch", "numpy", "python"}
+    TransMVSNet().load_state_dict(state["model"], strict=True)
+    assert result.curve.is_file() and result.curve.stat().st_size > 0
+    assert not [name for name in os.listdir(tmp_path) if name.endswith(".tmp")]
+
+
+def test_epoch_checkpoint_and_schedule(synthetic, tmp_path):
+    # 5 samples (5 views x 1 light) in batches of 2: two steps per epoch; lr halves after epoch 1
+    result = train(_config(synthetic, tmp_path, epochs=2, batch_size=2, lights=(0,), milestones=(1,)))
+    assert result.steps == 4
+    assert (tmp_path / "checkpoint_000000.ckpt").is_file() and (tmp_path / "checkpoint_000001.ckpt").is_file()
+    assert [entry["lr"] for entry in _log(result.log)] == [1e-3, 1e-3, 5e-4, 5e-4]
+    assert [entry["epoch"] for entry in _log(result.log)] == [0, 0, 1, 1]
+    state = torch.load(tmp_path / "checkpoint_000000.ckpt", weights_only=False)
+    assert state["epoch"] == 0 and state["step"] == 2
+
+
+def test_resume_equals_uninterrupted(synthetic, tmp_path):
+    straight = train(_config(synthetic, tmp_path / "straight", max_steps=4))
+    train(_config(synthetic, tmp_path / "resumed", max_steps=2))
+    with open(tmp_path / "resumed" / "log.jsonl", "a") as log:  # a step logged but never saved: the crash
+        log.write(json.dumps({"step": 3, "epoch": 0, "loss": -1.0, "lr": 1.0}) + "\n")
+    resumed = train(_config(synthetic, tmp_path / "resumed", max_steps=4), resume=True)
+    assert resumed.steps == 4
+    a = torch.load(straight.checkpoint, weights_only=False)
+    b = torch.load(resumed.checkpoint, weights_only=False)
+    for key, value in a["model"].items():
+        torch.testing.assert_close(b["model"][key], value, rtol=0, atol=1e-6, msg=key)
+    losses_a = [entry["loss"] for entry in _log(straight.log)]
+    losses_b = [entry["loss"] for entry in _log(resumed.log)]
+    assert len(losses_b) == 4
+    np.testing.assert_allclose(losses_b, losses_a, rtol=0, atol=1e-6)
+
+
+def test_resume_without_checkpoint(synthetic, tmp_path):
+    with pytest.raises(FileNotFoundError, match="last.ckpt"):
+        train(_config(synthetic, tmp_path), resume=True)
+
+
+def test_config_validation(synthetic, tmp_path):
+    with pytest.raises(ValueError, match="batch_size"):
+        _config(synthetic, tmp_path, batch_size=0)
+    with pytest.raises(ValueError, match="stage_weights"):
+        _config(synthetic, tmp_path, stage_weights=(1.0, 1.0))
+    with pytest.raises(ValueError, match="fewer than one batch"):
+        train(_config(synthetic, tmp_path, batch_size=64))
+
+
+def test_save_checkpoint_atomic_round_trip(tmp_path):
+    path = save_checkpoint_atomic(tmp_path / "sub" / "x.ckpt", {"a": torch.arange(3)})
+    assert torch.equal(torch.load(path)["a"], torch.arange(3))
+    assert os.listdir(path.parent) == ["x.ckpt"]
+
+
+def test_loss_curve_image():
+    image = loss_curve_image([3.0, 2.0, 1.0], height=50, width=100, margin=5)
+    assert image.shape == (50, 100, 3) and image.dtype == np.uint8
+    curve = np.all(image == (30, 60, 200), axis=-1)
+    # the first point (highest loss) is top left, the last bottom right
+    assert curve[5, 5] and curve[50 - 5 - 1, 100 - 5 - 1]
+    assert loss_curve_image([]).shape == (240, 480, 3)
+
+
+def test_cli_train_and_resume(synthetic, tmp_path, capsys):
+    from geomvs_models.cli import main
+
+    config = tmp_path / "config.json"
+    config.write_text(json.dumps({"lights": [0], "seed": 3, "device": "cpu", "max_steps": 1}))
+    argv = ["train", "--config", str(config), "--data", str(synthetic.training_root), "--list",
+            str(synthetic.train_list), "--out", str(tmp_path / "run"), "--epochs", "1", "--batch-size", "1",
+            "--nviews", "3", "--crop", *map(str, CROP), "--quiet"]
+    assert main(argv) == 0
+    assert main([*argv, "--max-steps", "2", "--resume"]) == 0
+    assert "trained 2 steps" in capsys.readouterr().out
+    assert [entry["step"] for entry in _log(tmp_path / "run" / "log.jsonl")] == [1, 2]
+    config.write_text(json.dumps({"bogus": 1}))
+    with pytest.raises(SystemExit, match="unknown options"):
+        main(argv)
