@@ -175,12 +175,13 @@ def camera_centers(extrinsics: torch.Tensor) -> torch.Tensor:
     """World positions of the camera centres, ``-R^T t``.
 
     Args:
-        extrinsics: shape `(..., 4, 4)`: world-to-camera.
+        extrinsics: shape `(..., 4, 4)` or `(..., 3, 4)`: world-to-camera ``[R | t]``.
 
     Returns:
         shape `(..., 3)`.
     """
-    check_shapes({"extrinsics": (extrinsics, "... 4 4")})
+    if extrinsics.ndim < 2 or extrinsics.shape[-2] not in (3, 4) or extrinsics.shape[-1] != 4:
+        raise ValueError(f"extrinsics: expected shape (..., 4, 4) or (..., 3, 4), got {tuple(extrinsics.shape)}")
     rotation = extrinsics[..., :3, :3]
     translation = extrinsics[..., :3, 3:]
     return -(rotation.transpose(-1, -2) @ translation)[..., 0]

@@ -20,6 +20,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from geomvs import cameras
 from geomvs._checks import check_finite, check_shapes
 from geomvs.io.pair import ViewPair
 
@@ -29,7 +30,7 @@ __all__ = ["camera_centers", "view_selection_scores", "select_views"]
 def camera_centers(extrinsics: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
     """Camera centres in world coordinates, ``c = -R^T t``, from world-to-camera extrinsics.
 
-    Differentiable for torch input; dtype and device follow the input.
+    :func:`geomvs.cameras.camera_centers` for numpy arrays as well as tensors. Differentiable for torch input; dtype and device follow the input.
 
     Args:
         extrinsics: shape `(..., 4, 4)` or `(..., 3, 4)`: world-to-camera ``[R | t]``.
@@ -41,11 +42,7 @@ def camera_centers(extrinsics: np.ndarray | torch.Tensor) -> np.ndarray | torch.
     torch.Size([2, 3])
     """
     is_numpy = not isinstance(extrinsics, torch.Tensor)
-    ext = torch.as_tensor(np.asarray(extrinsics)) if is_numpy else extrinsics
-    if ext.ndim < 2 or ext.shape[-2] not in (3, 4) or ext.shape[-1] != 4:
-        raise ValueError(f"extrinsics: expected shape (..., 4, 4) or (..., 3, 4), got {tuple(ext.shape)}")
-    rot, trans = ext[..., :3, :3], ext[..., :3, 3:]
-    centres = -(rot.transpose(-1, -2) @ trans)[..., 0]
+    centres = cameras.camera_centers(torch.as_tensor(np.asarray(extrinsics)) if is_numpy else extrinsics)
     return centres.numpy() if is_numpy else centres
 
 
