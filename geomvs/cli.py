@@ -12,21 +12,34 @@ from pathlib import Path
 __all__ = ["main"]
 
 
-def _demo(args: argparse.Namespace) -> int:
+def _demo(args: argparse.Namespace, demo_methods: dict) -> int:
     from geomvs.demo import DemoConfig, run_demo
 
     config = DemoConfig(**{f.name: getattr(args, f.name) for f in fields(DemoConfig)})
-    scores = run_demo(args.out, config, progress=not args.quiet)
-    depth, cloud = scores["depth"], scores["point_cloud"]
-    print(f"\nplane-sweep reconstruction of synthetic scene {config.seed} "
-          f"({config.num_views} views, {config.height}x{config.width}) -> {args.out}")
-    print(f"  depth maps : MAE {depth['mae']:.2f} mm, within 2 intervals {depth['within_interval'][2.0]:.1f} %, "
-          f"RMSE {depth['rmse']:.2f} mm")
-    print(f"  point cloud: {scores['fused_points']} points, accuracy {cloud['accuracy']:.3f} mm, "
-          f"completeness {cloud['completeness']:.3f} mm, overall {cloud['overall']:.3f} mm")
-    print(f"  outputs    : {args.out}/fused.ply, {args.out}/preview/*.png, {args.out}/scores.json "
-          f"({scores['seconds']:.1f} s)")
+    names = args.methods or list(demo_methods)
+    unknown = [name for name in names if name not in demo_methods]
+    if unknown:
+        raise SystemExit(f"geomvs demo: --methods: unknown {unknown}; expected some of {list(demo_methods)}")
+    methods = {name: demo_methods[name](args, config) for name in names}
+    scores = run_demo(args.out, config, methods=methods, progress=not args.quiet)
+    print(f"\nsynthetic scene {config.seed} ({config.num_views} views, {config.height}x{config.width}, "
+          f"depth interval {scores['depth_interval_mm']:.2f} mm) -> {args.out}")
+    print(f"  {'method':<12} {'MAE mm':>8} {'<2 int. %':>9} {'RMSE mm':>8} {'points':>8} {'acc. mm':>8} "
+          f"{'compl. mm':>9} {'overall mm':>10} {'time s':>7}")
+    for name, result in scores["methods"].items():
+        depth, cloud = result["depth"], result["point_cloud"]
+        print(f"  {name:<12} {depth['mae']:8.2f} {depth['within_interval'][2.0]:9.1f} {depth['rmse']:8.2f} "
+              f"{result['fused_points']:8d} {cloud['accuracy']:8.3f} {cloud['completeness']:9.3f} "
+              f"{cloud['overall']:10.3f} {result['seconds']:7.1f}")
+    print(f"  outputs: {args.out}/{{{','.join(scores['methods'])}}}/fused.ply, .../preview/*.png, "
+          f"{args.out}/scores.json ({scores['seconds']:.1f} s)")
     return 0
+
+
+def _plane_sweep_demo(args: argparse.Namespace, config):
+    from geomvs.demo import plane_sweep_method
+
+    return plane_sweep_method(config.num_depths)
 
 
 def _evaluate(args: argparse.Namespace) -> int:
@@ -53,7 +66,8 @@ def _evaluate(args: argparse.Namespace) -> int:
     if args.depth_est:
         if not args.depth_gt:
             raise SystemExit("geomvs evaluate: --depth-est needs --depth-gt")
-        depth = evaluate_depth_folder(args.depth_est, args.depth_gt, interval=args.interval)
+        depth = evaluate_depth_folder(args.depth_est, args.depth_gt, interval=args.interval,
+                                      gt_pattern=args.depth_gt_pattern)
         summary["depth_maps"] = depth
         d = depth["depth"]
         within = "".join(f", within {k:g} intervals {v:.1f} %" for k, v in d["within_interval"].items())
@@ -61,6 +75,31 @@ def _evaluate(args: argparse.Namespace) -> int:
               f"{within}")
     if args.json:
         atomic_write_bytes(args.json, json.dumps(summary, indent=2, default=float).encode())
+    return 0
+
+
+def _scan_numbers(tokens: list[str]) -> list[int]:
+    """``["1-3", "7"]`` -> ``[1, 2, 3, 7]`` (inclusive ranges and single numbers)."""
+    numbers: list[int] = []
+    for token in tokens:
+        first, dash, last = token.partition("-")
+        if not (first.isdigit() and (not dash or last.isdigit())):
+            raise SystemExit(f"geomvs synthetic: --scans: expected numbers or ranges like 1-32, got {token!r}")
+        numbers.extend(range(int(first), int(last if dash else first) + 1))
+    return numbers
+
+
+def _synthetic(args: argparse.Namespace) -> int:
+    from geomvs.data import write_synthetic_dtu
+
+    written = write_synthetic_dtu(
+        args.out, scans=_scan_numbers(args.scans), num_views=args.views, seed=args.seed,
+        train_size=tuple(args.train_size), raw_size=tuple(args.raw_size) if args.raw_size else None,
+        num_lights=args.lights, test_light=args.test_light, num_points=args.num_points,
+    )
+    print(f"wrote {len(written.scans)} synthetic scan(s) under {written.root}: training layout "
+          f"{written.training_root} ({written.train_size[0]}x{written.train_size[1]}), testing layout "
+          f"{written.testing_root} ({written.raw_size[0]}x{written.raw_size[1]}), lists {written.train_list.parent}")
     return 0
 
 
@@ -106,11 +145,20 @@ def _plane_sweep(args: argparse.Namespace):
     return plane_sweep_estimator(num_depths=args.num_depths)
 
 
-def build_parser(estimators: dict | None = None, extra_commands=None) -> argparse.ArgumentParser:
-    """The command-line parser; ``estimators`` maps ``--estimator`` names to factories taking the args;
-    ``extra_commands``, if given, is called with the subparsers object to add a model package's commands
-    (each sets ``run`` as its default)."""
+def build_parser(
+    estimators: dict | None = None, extra_commands=None, demo_methods: dict | None = None
+) -> argparse.ArgumentParser:
+    """The command-line parser.
+
+    Args:
+        estimators: ``predict --estimator`` names -> factories taking the parsed args.
+        extra_commands: called with the subparsers object to add a model package's commands (each sets
+            ``run`` as its default).
+        demo_methods: ``demo --methods`` names -> factories ``(args, DemoConfig) -> DemoMethod``, run
+            before the plane sweep (which is always available as ``plane-sweep``).
+    """
     estimators = {"plane-sweep": _plane_sweep, **(estimators or {})}
+    demo_methods = {**(demo_methods or {}), "plane-sweep": _plane_sweep_demo}
     parser = argparse.ArgumentParser(prog="geomvs", description=__doc__)
     commands = parser.add_subparsers(dest="command", required=True)
 
@@ -118,16 +166,19 @@ def build_parser(estimators: dict | None = None, extra_commands=None) -> argpars
 
     demo = commands.add_parser(
         "demo",
-        help="reconstruct a built-in synthetic scene (plane sweep -> fusion -> scores)",
-        description="Render a procedural scene, estimate every view's depth by a ZNCC plane sweep, fuse a "
-        "point cloud and score it against the exact ground truth.",
+        help="reconstruct a built-in synthetic scene with each depth method (depth -> fusion -> scores)",
+        description="Render a procedural scene, estimate every view's depth with each method (by default "
+        f"all of: {', '.join(demo_methods)}), fuse a point cloud per method and score depth and cloud against "
+        "the exact ground truth.",
     )
+    demo.add_argument("--methods", nargs="+", help=f"depth methods to run (default: {' '.join(demo_methods)})")
     demo.add_argument("--out", default="out/demo", help="output folder (default: out/demo)")
     for field in fields(DemoConfig):
         demo.add_argument(f"--{field.name.replace('_', '-')}", dest=field.name, type=type(field.default),
                           default=field.default, help=f"(default: {field.default})")
+    demo.add_argument("--checkpoint", help="weights of the learned methods (default: the shipped ones)")
     demo.add_argument("--quiet", action="store_true", help="no progress bars")
-    demo.set_defaults(run=_demo)
+    demo.set_defaults(run=lambda args: _demo(args, demo_methods))
 
     evaluate = commands.add_parser(
         "evaluate",
@@ -145,6 +196,9 @@ def build_parser(estimators: dict | None = None, extra_commands=None) -> argpars
                           help="F-score thresholds (Tanks and Temples)")
     evaluate.add_argument("--depth-est", help="folder of estimated depth maps (*.pfm)")
     evaluate.add_argument("--depth-gt", help="folder of ground-truth depth maps with the same names")
+    evaluate.add_argument("--depth-gt-pattern", metavar="PATTERN",
+                          help="ground-truth name of each estimated {view}.pfm, e.g. 'depth_map_{view:04d}.pfm' "
+                          "(DTU Depths_raw); default: the same file name")
     evaluate.add_argument("--interval", type=float, help="depth interval, for the within-k-intervals scores")
     evaluate.add_argument("--json", help="write the summary here (JSON)")
     evaluate.set_defaults(run=_evaluate)
@@ -162,7 +216,7 @@ def build_parser(estimators: dict | None = None, extra_commands=None) -> argpars
     predict.add_argument("--list", help="file with one scan name per line")
     predict.add_argument("--out", required=True, help="output folder")
     predict.add_argument("--estimator", default="plane-sweep", help=f"one of {sorted(estimators)}")
-    predict.add_argument("--checkpoint", help="model checkpoint for a learned estimator")
+    predict.add_argument("--checkpoint", help="model checkpoint for a learned estimator (default: its shipped weights)")
     predict.add_argument("--nviews", type=int, default=5, help="views per sample, reference included")
     predict.add_argument("--max-h", type=int, default=None, help="resize to fit this height (multiple of 32)")
     predict.add_argument("--max-w", type=int, default=None, help="resize to fit this width (multiple of 32)")
@@ -178,15 +232,40 @@ def build_parser(estimators: dict | None = None, extra_commands=None) -> argpars
     fuse.add_argument("--min-views", type=int, default=None, help="consistent source views needed")
     fuse.add_argument("--quiet", action="store_true", help="no progress bars")
     fuse.set_defaults(run=_fuse)
+
+    synthetic = commands.add_parser(
+        "synthetic",
+        help="write procedural scenes with exact ground truth in the DTU training and testing layouts",
+        description="Render procedural scenes (geomvs.synthetic) from one ring of cameras and write them as DTU's "
+        "training layout (Cameras, Rectified, Depths_raw), testing layout ({scan}/images, cams, pair.txt), "
+        "ground-truth point clouds (Points/stl) and observation masks (ObsMask). Deterministic.",
+    )
+    synthetic.add_argument("--out", required=True, help="output folder")
+    synthetic.add_argument("--scans", nargs="+", default=["1"], help="scan numbers or ranges, e.g. 1-32 40")
+    synthetic.add_argument("--views", type=int, default=49, help="cameras per scan (default: 49, as DTU)")
+    synthetic.add_argument("--train-size", type=int, nargs=2, default=[512, 640], metavar=("H", "W"),
+                           help="rectified training images (default: 512 640)")
+    synthetic.add_argument("--raw-size", type=int, nargs=2, metavar=("H", "W"),
+                           help="raw depth and testing images (default: DTU's proportions, 1200 1600 for 512 640)")
+    synthetic.add_argument("--lights", type=int, default=7, help="lighting conditions (default: 7)")
+    synthetic.add_argument("--test-light", type=int, default=3, help="lighting of the testing images (default: 3)")
+    synthetic.add_argument("--num-points", type=int, default=1_000_000,
+                           help="surface samples per scan for the ground-truth cloud (default: 1000000)")
+    synthetic.add_argument("--seed", type=int, default=0, help="seed of the cameras and scenes (default: 0)")
+    synthetic.set_defaults(run=_synthetic)
     if extra_commands is not None:
         extra_commands(commands)
     return parser
 
 
-def main(argv: list[str] | None = None, *, estimators: dict | None = None, extra_commands=None) -> int:
-    """Entry point; a model package passes its ``estimators`` and ``extra_commands`` (see ``geomvs_models.cli``)."""
+def main(
+    argv: list[str] | None = None, *, estimators: dict | None = None, extra_commands=None,
+    demo_methods: dict | None = None,
+) -> int:
+    """Entry point; a model package passes its ``estimators``, ``extra_commands`` and ``demo_methods`` (see
+    ``geomvs_models.cli``)."""
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    args = build_parser(estimators, extra_commands).parse_args(argv)
+    args = build_parser(estimators, extra_commands, demo_methods).parse_args(argv)
     return args.run(args)
 
 

@@ -1,10 +1,13 @@
 """The README's main job on the embedded default: a synthetic scene reconstructed end to end.
 
-A procedural scene (geomvs.synthetic) is rendered from a ring of cameras with exact depth; every view's
-depth is estimated by the weight-free plane sweep (geomvs.plane_sweep), filtered by geometric
-consistency and fused into one coloured point cloud (geomvs.fusion), then scored against the ground
-truth (geomvs.metrics). Everything is written under the output folder: per-view depth and confidence
-PFMs, PNG previews (per view, and of the fused cloud), ``fused.ply``, ``ground_truth.ply`` and ``scores.json``.
+A procedural scene (geomvs.synthetic) is rendered from a ring of cameras with exact depth. Each depth
+method (the weight-free plane sweep of geomvs.plane_sweep, and any learned estimator a model package
+hands over, e.g. the shipped TransMVSNet of ``geomvs_models``) estimates every view's depth from the same
+images, cameras, view pairs and depth range; the maps are filtered by geometric consistency and fused into
+one coloured point cloud (geomvs.fusion), and both are scored against the ground truth (geomvs.metrics).
+Everything is written under the output folder, one sub-folder per method: per-view depth and confidence
+PFMs, PNG previews (per view, and of the fused cloud) and ``fused.ply``; plus ``ground_truth.ply`` and
+``scores.json``.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ import logging
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Callable, Mapping, NamedTuple
 
 import numpy as np
 import torch
@@ -29,9 +33,13 @@ from geomvs.plane_sweep import plane_sweep_depth
 from geomvs.synthetic import random_scene, render, ring_cameras
 from geomvs.visualize import colorize, render_points, save_png
 
-__all__ = ["DemoConfig", "run_demo"]
+__all__ = ["DemoConfig", "DemoMethod", "plane_sweep_method", "run_demo", "sparse_view_pairs"]
 
 log = logging.getLogger(__name__)
+
+DemoMethod = Callable[[torch.Tensor, MultiViewCameras, torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
+"""A depth estimator for the demo: ``(images (1, V, 3, H, W), cameras (1 x V), depth_min (1,), depth_max (1,))``
+-> ``(depth (1, H, W), confidence (1, H, W))`` of view 0; called under ``torch.inference_mode``."""
 
 
 @dataclass(frozen=True)
@@ -78,65 +86,116 @@ def sparse_view_pairs(depths: torch.Tensor, cameras: MultiViewCameras, *, num_sr
     return select_views(scores, num_src=num_src)
 
 
-def run_demo(out_dir: str | Path, config: DemoConfig = DemoConfig(), *, progress: bool = True) -> dict:
-    """Run the whole synthetic reconstruction and return the scores (also written to ``scores.json``).
+def plane_sweep_method(num_depths: int = 128) -> DemoMethod:
+    """The weight-free ZNCC plane sweep (:func:`geomvs.plane_sweep.plane_sweep_depth`) as a :data:`DemoMethod`."""
+
+    def estimate(images, cameras, depth_min, depth_max):
+        result = plane_sweep_depth(images, cameras, depth_min, depth_max, num_depths=num_depths)
+        return result.depth, result.confidence
+
+    return estimate
+
+
+def run_demo(
+    out_dir: str | Path,
+    config: DemoConfig = DemoConfig(),
+    *,
+    methods: Mapping[str, DemoMethod] | None = None,
+    progress: bool = True,
+) -> dict:
+    """Reconstruct the scene with every method, each from the same images, cameras, pairs and range.
+
+    Writes ``pair.txt``, ``ground_truth.ply`` and ``scores.json`` under ``out_dir`` and, per method,
+    ``{method}/depth/{view:08d}.pfm`` (and ``_conf.pfm``), ``{method}/preview/{view:08d}.png``
+    (image | ground truth | depth | confidence), ``{method}/preview/fused_cloud.png`` and ``{method}/fused.ply``.
 
     Args:
         out_dir: output folder (created).
         config: :class:`DemoConfig`.
+        methods: name -> :data:`DemoMethod`, run in this order (None: the plane sweep alone, as
+            ``"plane-sweep"``).
         progress: show progress bars.
 
     Returns:
-        The scores as a dict (depth metrics over all views, point-cloud accuracy / completeness).
+        The scores (also written to ``scores.json``): ``{"methods": {name: {"depth", "point_cloud",
+        "fused_points", "seconds"}}, "config", "depth_interval_mm", "seconds"}``.
     """
+    methods = dict(methods) if methods is not None else {"plane-sweep": plane_sweep_method(config.num_depths)}
+    if not methods:
+        raise ValueError("methods: expected at least one depth estimator, got none")
     out = Path(out_dir)
-    (out / "depth").mkdir(parents=True, exist_ok=True)
-    (out / "preview").mkdir(parents=True, exist_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
 
     scene = random_scene(config.seed)
     rig = ring_cameras(config.num_views, height=config.height, width=config.width, seed=config.seed)
     rendering = render(scene, rig.intrinsics, rig.extrinsics, rig.height, rig.width, dtype=torch.float64)
-    images = rendering.images.float()
-    gt_depths = rendering.depths
     cameras = MultiViewCameras(rig.intrinsics[None], rig.extrinsics[None], rig.height, rig.width)
-    pairs = sparse_view_pairs(gt_depths, cameras, num_src=config.num_sources)
+    pairs = sparse_view_pairs(rendering.depths, cameras, num_src=config.num_sources)
     write_pair_txt(out / "pair.txt", pairs)
-    covered = gt_depths[rendering.mask]
+    covered = rendering.depths[rendering.mask]
     depth_min = float(covered.min()) * 0.95
     depth_max = float(covered.max()) * 1.05
-    interval = (depth_max - depth_min) / (config.num_depths - 1)
+    gt_points = _ground_truth_points(rendering.depths, rendering.mask, rig)
+    write_ply(out / "ground_truth.ply", gt_points, np.full((len(gt_points), 3), 200, dtype=np.uint8))
 
+    scores: dict = {"config": asdict(config), "methods": {},
+                    "depth_interval_mm": (depth_max - depth_min) / (config.num_depths - 1)}
+    for name, method in methods.items():
+        began = time.perf_counter()
+        result = _reconstruct(out / name, name, method, rendering, rig, cameras, pairs, (depth_min, depth_max),
+                              config, progress)
+        cloud = dtu_scores(result.points, gt_points, max_dist=20.0, downsample=0.2)
+        scores["methods"][name] = {
+            "depth": depth_metrics(result.depths, rendering.depths.float(), rendering.mask,
+                                   interval=scores["depth_interval_mm"])._asdict(),
+            "point_cloud": cloud._asdict(),
+            "fused_points": result.fused_points,
+            "seconds": time.perf_counter() - began,
+        }
+    scores["seconds"] = time.perf_counter() - start
+    atomic_write_bytes(out / "scores.json", json.dumps(scores, indent=2, default=float).encode())
+    return scores
+
+
+class _Reconstruction(NamedTuple):
+    depths: torch.Tensor  # (V, H, W)
+    points: np.ndarray  # (N, 3)
+    fused_points: int
+
+
+def _reconstruct(out: Path, name: str, method: DemoMethod, rendering, rig, cameras: MultiViewCameras,
+                 pairs: list[ViewPair], depth_range: tuple[float, float], config: DemoConfig,
+                 progress: bool) -> _Reconstruction:
+    """One method: depth of every view, previews, fusion, ``fused.ply``."""
+    (out / "depth").mkdir(parents=True, exist_ok=True)
+    (out / "preview").mkdir(parents=True, exist_ok=True)
+    images = rendering.images.float()
     cameras32 = cameras.to(torch.float32)
+    depth_min, depth_max = depth_range
     est_depths = torch.zeros(config.num_views, rig.height, rig.width)
     confidences = torch.zeros_like(est_depths)
-    for pair in tqdm(pairs, desc="plane sweep", unit="view", disable=not progress):
+    for pair in tqdm(pairs, desc=name, unit="view", disable=not progress):
         views = [pair.ref_view, *pair.src_views]
-        result = plane_sweep_depth(
-            images[None, views],
-            cameras32.select(views),
-            torch.tensor([depth_min]),
-            torch.tensor([depth_max]),
-            num_depths=config.num_depths,
-        )
-        est_depths[pair.ref_view] = result.depth[0]
-        confidences[pair.ref_view] = result.confidence[0]
-        name = f"{pair.ref_view:08d}"
-        write_pfm(out / "depth" / f"{name}.pfm", result.depth[0])
-        write_pfm(out / "depth" / f"{name}_conf.pfm", result.confidence[0])
-        gt = gt_depths[pair.ref_view].float()
-        mask = rendering.mask[pair.ref_view]
+        with torch.inference_mode():
+            depth, confidence = method(images[None, views], cameras32.select(views), torch.tensor([depth_min]),
+                                       torch.tensor([depth_max]))
+        est_depths[pair.ref_view] = depth[0].float()
+        confidences[pair.ref_view] = confidence[0].float()
+        view = f"{pair.ref_view:08d}"
+        write_pfm(out / "depth" / f"{view}.pfm", est_depths[pair.ref_view])
+        write_pfm(out / "depth" / f"{view}_conf.pfm", confidences[pair.ref_view])
         span = dict(vmin=depth_min, vmax=depth_max)
         row = np.concatenate(
             [
                 np.round(images[pair.ref_view].permute(1, 2, 0).numpy() * 255).astype(np.uint8),
-                colorize(gt, mask=mask, **span),
-                colorize(result.depth[0], **span),
-                colorize(result.confidence[0], vmin=0.0, vmax=1.0),
+                colorize(rendering.depths[pair.ref_view].float(), mask=rendering.mask[pair.ref_view], **span),
+                colorize(est_depths[pair.ref_view], **span),
+                colorize(confidences[pair.ref_view], vmin=0.0, vmax=1.0),
             ],
             axis=1,
         )
-        save_png(out / "preview" / f"{name}.png", row)
+        save_png(out / "preview" / f"{view}.png", row)
 
     fused = fuse_depth_maps(
         est_depths,
@@ -160,21 +219,7 @@ def run_demo(out_dir: str | Path, config: DemoConfig = DemoConfig(), *, progress
             axis=1,
         ),
     )
-    gt_points = _ground_truth_points(gt_depths, rendering.mask, rig)
-    write_ply(out / "ground_truth.ply", gt_points, np.full((len(gt_points), 3), 200, dtype=np.uint8))
-
-    metrics = depth_metrics(est_depths, gt_depths.float(), rendering.mask, interval=interval)
-    cloud = dtu_scores(fused.points, gt_points, max_dist=20.0, downsample=0.2)
-    scores = {
-        "config": asdict(config),
-        "depth": metrics._asdict(),
-        "point_cloud": cloud._asdict(),
-        "fused_points": int(len(fused.points)),
-        "depth_interval_mm": interval,
-        "seconds": time.perf_counter() - start,
-    }
-    atomic_write_bytes(out / "scores.json", json.dumps(scores, indent=2, default=float).encode())
-    return scores
+    return _Reconstruction(est_depths, np.asarray(fused.points), int(len(fused.points)))
 
 
 def _ground_truth_points(depths: torch.Tensor, mask: torch.Tensor, rig) -> np.ndarray:

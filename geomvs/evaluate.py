@@ -68,32 +68,49 @@ def evaluate_depth_folder(
     *,
     interval: float | None = None,
     thresholds: tuple[float, ...] = (2.0, 4.0, 8.0),
+    gt_pattern: str | None = None,
 ) -> dict:
-    """Depth metrics over every ``*.pfm`` of ``gt_dir`` that has a namesake in ``est_dir``.
+    """Depth metrics over matched pairs of depth maps, all pixels pooled; ground truth > 0 marks the valid ones.
 
-    Ground truth > 0 marks the valid pixels; all maps are pooled.
+    Without ``gt_pattern`` every ``*.pfm`` of ``gt_dir`` is paired with its namesake in ``est_dir``. With
+    it, every ``{view}.pfm`` of ``est_dir`` (the layout ``predict`` writes, ``{view:08d}.pfm``) is paired with
+    ``gt_dir / gt_pattern.format(view=view)``, e.g. ``"depth_map_{view:04d}.pfm"`` for DTU's ``Depths_raw``.
 
     Raises:
-        FileNotFoundError: a folder is missing, or an estimate for a ground-truth map is missing.
-        ValueError: no ground-truth map, or mismatched sizes (naming the file).
+        FileNotFoundError: a folder is missing, or the partner of a map is missing.
+        ValueError: no map to score, a file name that is not a view number (with ``gt_pattern``), or
+            mismatched sizes (naming the file).
     """
     est_dir, gt_dir = Path(est_dir), Path(gt_dir)
     for folder in (est_dir, gt_dir):
         if not folder.is_dir():
             raise FileNotFoundError(f"{folder}: folder not found")
-    names = sorted(p.name for p in gt_dir.glob("*.pfm"))
-    if not names:
-        raise ValueError(f"{gt_dir}: expected ground-truth depth maps (*.pfm), found none")
+    if gt_pattern is None:
+        names = sorted(p.name for p in gt_dir.glob("*.pfm"))
+        if not names:
+            raise ValueError(f"{gt_dir}: expected ground-truth depth maps (*.pfm), found none")
+        pairs = [(est_dir / name, gt_dir / name) for name in names]
+    else:
+        estimates = sorted(est_dir.glob("*.pfm"))
+        if not estimates:
+            raise ValueError(f"{est_dir}: expected estimated depth maps (*.pfm), found none")
+        pairs = []
+        for path in estimates:
+            if not path.stem.isdigit():
+                raise ValueError(f"{path}: expected a view number as the file name (e.g. 00000003.pfm)")
+            pairs.append((path, gt_dir / gt_pattern.format(view=int(path.stem))))
     estimates, truths = [], []
-    for name in names:
-        if not (est_dir / name).is_file():
-            raise FileNotFoundError(f"{est_dir / name}: no estimate for ground truth {gt_dir / name}")
-        est, gt = read_pfm(est_dir / name), read_pfm(gt_dir / name)
+    for est_path, gt_path in pairs:
+        for path, partner in ((est_path, gt_path), (gt_path, est_path)):
+            if not path.is_file():
+                raise FileNotFoundError(f"{path}: not found (the partner of {partner})")
+        est, gt = read_pfm(est_path), read_pfm(gt_path)
         if est.shape != gt.shape or gt.ndim != 2:
-            raise ValueError(f"{est_dir / name}: expected a single-channel map of shape {gt.shape}, got {est.shape}")
+            raise ValueError(f"{est_path}: expected a single-channel map of shape {gt.shape} like {gt_path}, "
+                             f"got {est.shape}")
         estimates.append(torch.from_numpy(np.ascontiguousarray(est)).flatten())
         truths.append(torch.from_numpy(np.ascontiguousarray(gt)).flatten())
     # Maps may differ in size (scenes of several resolutions): pool all pixels as one row.
     est, gt = torch.cat(estimates)[None, None], torch.cat(truths)[None, None]
     metrics = depth_metrics(est, gt, gt > 0, interval=interval, thresholds=thresholds)
-    return {"depth": metrics._asdict(), "maps": len(names)}
+    return {"depth": metrics._asdict(), "maps": len(pairs)}

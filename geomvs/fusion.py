@@ -213,8 +213,8 @@ def iter_fused_views(
         One :class:`FusedView` per entry of ``pairs``, in order.
 
     Raises:
-        ValueError: for an unknown method or average, bad thresholds, or a view with bad shapes
-            (the message names the view).
+        ValueError: for an unknown method or average, bad thresholds, ``min_views`` above every view's
+            number of sources, or a view with bad shapes (the message names the view).
     """
     if method not in _DEFAULT_MIN_VIEWS:
         raise ValueError(f"method: expected 'geometric' or 'dynamic', got {method!r}")
@@ -224,6 +224,10 @@ def iter_fused_views(
     if min_views < 1:
         raise ValueError(f"min_views: expected at least 1, got {min_views}")
     entries = [(int(entry[0]), [int(s) for s in entry[1]]) for entry in pairs]
+    most = max((len(src) for _, src in entries), default=0)
+    if entries and min_views > most:
+        raise ValueError(f"min_views: {min_views} agreeing source views can never be met, the views have at most "
+                         f"{most} sources; pass min_views <= {most} or pairs with more sources")
     held: dict[int, FusionView] = {}
     for ref_id, src_ids in tqdm(entries, desc="fusing", unit="view", disable=not progress):
         needed = [ref_id, *src_ids]

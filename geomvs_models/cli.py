@@ -1,4 +1,5 @@
-"""The ``geomvs`` command with the learned estimators of this package (``--estimator transmvsnet``).
+"""The ``geomvs`` command with the learned estimators of this package (``predict --estimator transmvsnet``,
+``demo --methods transmvsnet``, the default of both being the shipped weights) and ``geomvs train``.
 
 The geometry package's command line cannot import the models (``geomvs`` never imports
 ``geomvs_models``), so the installed ``geomvs`` command starts here and hands its estimators over.
@@ -18,6 +19,12 @@ def _transmvsnet(args: argparse.Namespace):
     from geomvs_models.inference import transmvsnet_estimator
 
     return transmvsnet_estimator(args.checkpoint)
+
+
+def _transmvsnet_demo(args: argparse.Namespace, config):
+    from geomvs_models.inference import transmvsnet_method
+
+    return transmvsnet_method(args.checkpoint)
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -46,7 +53,9 @@ def _train(args: argparse.Namespace) -> int:
         "lr": args.lr, "weight_decay": args.weight_decay, "milestones": tuple(args.milestones) if args.milestones else None,
         "stage_weights": tuple(args.stage_weights) if args.stage_weights else None, "focal_gamma": args.focal_gamma,
         "seed": args.seed, "save_every_steps": args.save_every_steps, "max_steps": args.max_steps,
-        "num_workers": args.num_workers, "device": args.device,
+        "num_workers": args.num_workers, "device": args.device, "precision": args.precision,
+        "lights": tuple(args.lights) if args.lights else None, "val_scans": args.val_list,
+        "val_max_samples": args.val_max_samples, "backend": args.backend,
     }
     options.update({key: value for key, value in overrides.items() if value is not None})
     for key in ("crop_size", "milestones", "stage_weights", "lights"):
@@ -66,8 +75,10 @@ def _add_train(commands) -> None:
         "train",
         help="train TransMVSNet on DTU-layout data (official schedule; checkpoints; exact resume)",
         description="Train TransMVSNet with Adam and the official loss and schedule. Options come from "
-        "--config (a JSON object of TrainConfig fields) overridden by the command line. Writes log.jsonl, "
-        "checkpoint_{epoch:06d}.ckpt, last.ckpt and loss_curve.png under --out.",
+        "--config (a JSON object of TrainConfig fields, e.g. {\"model\": {\"num_depths\": [48, 32, 8]}}) "
+        "overridden by the command line. Writes log.jsonl, checkpoint_{epoch:06d}.ckpt, last.ckpt, "
+        "loss_curve.png and, with --val-list, val.jsonl under --out. Several processes: "
+        "torchrun --nproc_per_node N -m geomvs_models.cli train ... (gloo on CPU, NCCL on GPU).",
     )
     train.add_argument("--config", help="JSON file of TrainConfig options")
     train.add_argument("--data", help="DTU training folder (Cameras, Rectified, Depths_raw)")
@@ -77,6 +88,7 @@ def _add_train(commands) -> None:
     train.add_argument("--batch-size", type=int, help="samples per step (default: 1)")
     train.add_argument("--nviews", type=int, help="views per sample (default: 5)")
     train.add_argument("--crop", type=int, nargs=2, metavar=("H", "W"), help="crop size (default: 512 640)")
+    train.add_argument("--lights", type=int, nargs="+", help="lighting conditions sampled (default: 0 1 2 3 4 5 6)")
     train.add_argument("--lr", type=float, help="learning rate (default: 1e-3)")
     train.add_argument("--weight-decay", type=float, help="Adam weight decay (default: 1e-4)")
     train.add_argument("--milestones", type=int, nargs="+", help="epochs halving the lr (default: 6 8 12)")
@@ -87,13 +99,19 @@ def _add_train(commands) -> None:
     train.add_argument("--max-steps", type=int, help="stop after this many steps in total")
     train.add_argument("--num-workers", type=int, help="DataLoader workers (default: 0)")
     train.add_argument("--device", help="cpu, cuda, ... (default: cuda when available)")
+    train.add_argument("--precision", choices=["fp32", "bf16", "fp16"],
+                       help="fp32 (default), or mixed precision (fp16 on CUDA only)")
+    train.add_argument("--val-list", help="scan list scored after every epoch (depth metrics into val.jsonl)")
+    train.add_argument("--val-max-samples", type=int, help="score at most this many validation samples")
+    train.add_argument("--backend", help="torch.distributed backend under torchrun (default: nccl on GPU, gloo on CPU)")
     train.add_argument("--resume", action="store_true", help="continue from {out}/last.ckpt")
     train.add_argument("--quiet", action="store_true", help="no progress bar")
     train.set_defaults(run=_train)
 
 
 def main(argv: list[str] | None = None) -> int:
-    return geomvs_main(argv, estimators={"transmvsnet": _transmvsnet}, extra_commands=_add_train)
+    return geomvs_main(argv, estimators={"transmvsnet": _transmvsnet}, extra_commands=_add_train,
+                       demo_methods={"transmvsnet": _transmvsnet_demo})
 
 
 if __name__ == "__main__":

@@ -257,6 +257,16 @@ class _ModulatedDeformConv2d(torch.autograd.Function):
         return grad_input, grad_offset, grad_mask, grad_weight, grad_bias, None
 
 
+def _autocast_dtype(device_type: str) -> torch.dtype | None:
+    """The dtype ``torch.autocast`` casts convolutions to on this device type, or None outside autocast."""
+    if hasattr(torch, "get_autocast_dtype"):  # torch >= 2.4
+        enabled = torch.is_autocast_enabled(device_type)
+        return torch.get_autocast_dtype(device_type) if enabled else None
+    if device_type == "cpu":
+        return torch.get_autocast_cpu_dtype() if torch.is_autocast_cpu_enabled() else None
+    return torch.get_autocast_gpu_dtype() if torch.is_autocast_enabled() else None
+
+
 def modulated_deform_conv2d(
     input: torch.Tensor,
     offset: torch.Tensor,
@@ -396,15 +406,20 @@ class DeformConv2d(nn.Module):
         nn.init.zeros_(self.conv_offset_mask.bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """`(B, C, H, W)` -> `(B, O, Ho, Wo)`."""
+        """`(B, C, H, W)` -> `(B, O, Ho, Wo)`; under ``torch.autocast`` in the autocast dtype, like ``nn.Conv2d``."""
         offset_mask = self.conv_offset_mask(x)
         num_offsets = 2 * self.weight.shape[-2] * self.weight.shape[-1]
+        weight, bias = self.weight, self.bias
+        dtype = _autocast_dtype(x.device.type)
+        if dtype is not None:
+            x, offset_mask, weight = x.to(dtype), offset_mask.to(dtype), weight.to(dtype)
+            bias = bias.to(dtype) if bias is not None else None
         return modulated_deform_conv2d(
             x,
             offset_mask[:, :num_offsets],
             torch.sigmoid(offset_mask[:, num_offsets:]),
-            self.weight,
-            self.bias,
+            weight,
+            bias,
             stride=self.stride,
             padding=self.padding,
             dilation=self.dilation,

@@ -1,32 +1,83 @@
-"""TransMVSNet as a depth estimator for :func:`geomvs.pipeline.predict_dataset`."""
+"""TransMVSNet as a depth estimator: for :func:`geomvs.pipeline.predict_dataset` and for ``geomvs demo``.
+
+Without a checkpoint both load the model shipped with this package (:func:`shipped_checkpoint`), trained
+here on procedural scenes; it is not the published DTU model (see ``geomvs_models/weights/MODEL_CARD.md``).
+"""
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import torch
 
+from geomvs.cameras import MultiViewCameras
 from geomvs.pipeline import DepthEstimator
-from geomvs_models.checkpoint import load_checkpoint
-from geomvs_models.transmvsnet import TransMVSNet
+from geomvs_models.checkpoint import read_checkpoint
+from geomvs_models.transmvsnet import TransMVSNet, TransMVSNetConfig
 
-__all__ = ["transmvsnet_estimator"]
+__all__ = ["SHIPPED_CHECKPOINT", "shipped_checkpoint", "load_transmvsnet", "transmvsnet_estimator",
+           "transmvsnet_method"]
+
+_log = logging.getLogger(__name__)
+
+SHIPPED_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "transmvsnet_synthetic.ckpt"
+
+
+def shipped_checkpoint() -> Path:
+    """The path of the shipped TransMVSNet weights (trained on synthetic scenes; see the model card).
+
+    Raises:
+        FileNotFoundError: the package was installed without its weights.
+    """
+    if not SHIPPED_CHECKPOINT.is_file():
+        raise FileNotFoundError(f"{SHIPPED_CHECKPOINT}: the shipped TransMVSNet weights are missing from this "
+                                "installation; pass a checkpoint explicitly")
+    return SHIPPED_CHECKPOINT
+
+
+def load_transmvsnet(checkpoint: str | Path | None = None, *, device: str | torch.device = "cpu") -> TransMVSNet:
+    """TransMVSNet in eval mode with the weights of ``checkpoint`` (``strict=True``; None: the shipped ones).
+
+    The model options saved with the checkpoint by ``geomvs train`` are used; files without them (the
+    official ones) get the official configuration.
+    """
+    if checkpoint is None:
+        checkpoint = shipped_checkpoint()
+        _log.info("TransMVSNet weights: %s (trained on synthetic scenes, not the published DTU model)", checkpoint)
+    state_dict, options = read_checkpoint(checkpoint)
+    config = TransMVSNetConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in (options or {}).items()})
+    model = TransMVSNet(config)
+    model.load_state_dict(state_dict, strict=True)
+    return model.to(device).eval()
 
 
 def transmvsnet_estimator(checkpoint: str | Path | None = None, *, device: str = "cpu") -> DepthEstimator:
-    """The official DTU TransMVSNet, optionally loaded from a checkpoint (``strict=True``), in eval mode.
+    """TransMVSNet (:func:`load_transmvsnet`) as a :data:`~geomvs.pipeline.DepthEstimator`.
 
     The returned callable takes a batched official-layout sample and returns the finest stage's
     ``(depth, photometric_confidence)``, each `(B, H, W)`.
     """
-    model = TransMVSNet()
-    if checkpoint is not None:
-        model.load_state_dict(load_checkpoint(checkpoint), strict=True)
-    model = model.to(device).eval()
+    model = load_transmvsnet(checkpoint, device=device)
 
     def estimate(batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
         proj = {key: value.to(device) for key, value in batch["proj_matrices"].items()}
         out = model(batch["imgs"].to(device), proj, batch["depth_values"].to(device))
         return out["depth"], out["photometric_confidence"]
+
+    return estimate
+
+
+def transmvsnet_method(checkpoint: str | Path | None = None, *, device: str = "cpu"):
+    """TransMVSNet (:func:`load_transmvsnet`) as a :data:`geomvs.demo.DemoMethod`.
+
+    The callable maps ``(images (1, V, 3, H, W), cameras, depth_min (1,), depth_max (1,))`` to the finest
+    stage's ``(depth, confidence)``, each `(1, H, W)`, through :meth:`TransMVSNet.estimate`.
+    """
+    model = load_transmvsnet(checkpoint, device=device)
+
+    def estimate(images: torch.Tensor, cameras: MultiViewCameras, depth_min: torch.Tensor, depth_max: torch.Tensor):
+        out = model.estimate(images.to(device), cameras.to(device), depth_min.to(device), depth_max.to(device))
+        return out.depth, out.confidence
 
     return estimate

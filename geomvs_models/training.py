@@ -7,30 +7,44 @@ optimiser, scheduler, epoch, step and the torch / numpy / python RNG states and 
 atomically (a temporary file in the same folder, then ``os.replace``). The sample order of an
 epoch comes from a generator seeded by ``(seed, epoch)``, so a run resumed from ``last.ckpt``
 sees exactly the batches, and ends with exactly the weights, of an uninterrupted run.
+
+Multi-process training (``torchrun --nproc_per_node N -m geomvs_models.cli train ...``, or several
+machines) uses ``torch.distributed``: gloo on CPU, NCCL on GPU (one GPU per process, ``LOCAL_RANK``).
+Every process takes its share of each epoch's permutation (sample ``i`` of the permutation goes to
+rank ``i % world_size``), gradients are averaged by ``DistributedDataParallel``, the logged loss is the
+mean over processes, and rank 0 alone writes the log, checkpoints and curve (which hold the model
+without DDP's ``module.`` prefix). ``precision`` ``"bf16"`` / ``"fp16"`` runs the forward pass and loss
+under ``torch.autocast`` (fp16 with a gradient scaler, saved with the checkpoint); validation (optional)
+scores the finest stage's depth on a held-out scan list after every epoch into ``{out}/val.jsonl``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
+import math
 import os
 import random
 import tempfile
 import types
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Iterator, NamedTuple, Sequence
 
 import numpy as np
 import torch
+import torch.distributed as dist
 from torch.utils.data import DataLoader, Sampler
 
 from geomvs.data import DTUTrainDataset
 
-__all__ = ["TrainConfig", "TrainResult", "train", "training_step", "save_checkpoint_atomic", "loss_curve_image"]
+__all__ = ["TrainConfig", "TrainResult", "train", "training_step", "validate", "save_checkpoint_atomic",
+           "loss_curve_image"]
 
 _log = logging.getLogger(__name__)
 _STAGES = ("stage1", "stage2", "stage3")
+_PRECISIONS = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}
 
 
 @dataclass(frozen=True)
@@ -56,9 +70,17 @@ class TrainConfig:
         save_every_steps: also write ``last.ckpt`` every this many steps (0: only at epoch ends).
         max_steps: stop after this many steps in total (None: run all epochs).
         num_workers: DataLoader workers.
-        device: ``"cpu"``, ``"cuda"``... (None: CUDA when available).
+        device: ``"cpu"``, ``"cuda"``... (None: CUDA when available; under ``torchrun`` on GPU, the
+            process's ``cuda:LOCAL_RANK``).
         deterministic: ``torch.use_deterministic_algorithms`` during training (restored afterwards).
         progress: show a tqdm bar.
+        precision: ``"fp32"``, or mixed precision ``"bf16"`` / ``"fp16"`` (autocast; fp16 scales the loss).
+        model: :class:`~geomvs_models.transmvsnet.TransMVSNetConfig` fields (e.g. ``{"num_depths": [48, 32, 8]}``);
+            saved in each checkpoint as ``model_config``.
+        val_scans: a scan list file or names scored after every epoch (None: no validation).
+        val_light: the lighting condition of the validation samples.
+        val_max_samples: score at most this many validation samples (None: all), the first ones in order.
+        backend: ``torch.distributed`` backend under ``torchrun`` (None: NCCL on GPU, gloo on CPU).
     """
 
     data: str | os.PathLike
@@ -82,8 +104,19 @@ class TrainConfig:
     device: str | None = None
     deterministic: bool = True
     progress: bool = True
+    precision: str = "fp32"
+    model: dict = field(default_factory=dict)
+    val_scans: str | os.PathLike | Sequence[str] | None = None
+    val_light: int = 3
+    val_max_samples: int | None = None
+    backend: str | None = None
 
     def __post_init__(self) -> None:
+        if self.precision not in _PRECISIONS:
+            raise ValueError(f"precision: expected one of {sorted(_PRECISIONS)}, got {self.precision!r}")
+        if self.val_max_samples is not None and self.val_max_samples < 1:
+            raise ValueError(f"val_max_samples: expected a positive integer or None, got {self.val_max_samples}")
+        self.model_config()  # fails early on unknown or invalid model options
         for name in ("epochs", "batch_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name}: expected a positive integer, got {getattr(self, name)}")
@@ -97,6 +130,17 @@ class TrainConfig:
         if len(self.stage_weights) != len(_STAGES):
             raise ValueError(f"stage_weights: expected {len(_STAGES)} values, got {self.stage_weights}")
 
+    def model_config(self):
+        """The :class:`~geomvs_models.transmvsnet.TransMVSNetConfig` of ``model`` (lists become tuples)."""
+        from geomvs_models.transmvsnet import TransMVSNetConfig
+
+        known = {f.name for f in fields(TransMVSNetConfig)}
+        unknown = sorted(set(self.model) - known)
+        if unknown:
+            raise ValueError(f"model: unknown TransMVSNet options {unknown}; expected some of {sorted(known)}")
+        options = {key: tuple(value) if isinstance(value, list) else value for key, value in self.model.items()}
+        return TransMVSNetConfig(**options)
+
 
 class TrainResult(NamedTuple):
     """What :func:`train` did: total ``steps`` done, the final ``checkpoint``, the ``log`` and loss ``curve``."""
@@ -108,17 +152,25 @@ class TrainResult(NamedTuple):
 
 
 class _EpochSampler(Sampler[int]):
-    """A permutation drawn from a generator seeded by ``(seed, epoch)``, from position ``start`` on."""
+    """Rank ``rank``'s share of a permutation drawn from a generator seeded by ``(seed, epoch)``.
 
-    def __init__(self, size: int, seed: int, epoch: int, start: int = 0):
+    The permutation's ``i``-th sample goes to rank ``i % world``; each rank keeps ``length`` samples (an equal
+    share, so every rank takes the same number of steps) and yields them from position ``start`` on.
+    """
+
+    def __init__(self, size: int, seed: int, epoch: int, start: int = 0, *, rank: int = 0, world: int = 1,
+                 length: int | None = None):
         self.size, self.seed, self.epoch, self.start = size, seed, epoch, start
+        self.rank, self.world = rank, world
+        self.length = size // world if length is None else length
 
     def __iter__(self) -> Iterator[int]:
         generator = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
-        return iter(torch.randperm(self.size, generator=generator)[self.start:].tolist())
+        order = torch.randperm(self.size, generator=generator)[self.rank :: self.world][: self.length]
+        return iter(order[self.start :].tolist())
 
     def __len__(self) -> int:
-        return self.size - self.start
+        return self.length - self.start
 
 
 def save_checkpoint_atomic(path: str | os.PathLike, payload: dict) -> Path:
@@ -201,13 +253,26 @@ def loss_curve_image(losses: Sequence[float], *, height: int = 240, width: int =
 
 
 def _rng_state() -> dict:
-    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+    """The torch, numpy and python RNG states in types ``torch.load(weights_only=True)`` accepts."""
+    kind, keys, position, has_gauss, cached = np.random.get_state()
+    return {
+        "torch": torch.get_rng_state(),
+        "numpy": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)), "position": int(position),
+                  "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
+        "python": random.getstate(),
+    }
 
 
 def _set_rng_state(state: dict) -> None:
     torch.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])
+    numpy_state = state["numpy"]
+    np.random.set_state((numpy_state["kind"], numpy_state["keys"].numpy().astype(np.uint32), numpy_state["position"],
+                         numpy_state["has_gauss"], numpy_state["cached_gaussian"]))
     random.setstate(state["python"])
+
+
+def _world() -> int:
+    return dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
 
 
 def training_step(
@@ -217,8 +282,13 @@ def training_step(
     *,
     stage_weights: Sequence[float] = (1.0, 1.0, 1.0),
     gamma: float = 0.0,
+    autocast_dtype: torch.dtype | None = None,
+    scaler: "torch.amp.GradScaler | None" = None,
 ) -> float:
     """One optimisation step of the official loss on a collated :class:`~geomvs.data.DTUTrainDataset` batch.
+
+    Under ``torch.distributed`` (a DDP-wrapped ``model``) the finiteness check and the returned loss are
+    agreed over all processes, so every process raises or steps together.
 
     Args:
         model: a :class:`~geomvs_models.transmvsnet.TransMVSNet` (or anything with its official call).
@@ -227,129 +297,260 @@ def training_step(
             `(B, N)`, on the model's device.
         stage_weights: loss weight per stage.
         gamma: focal parameter.
+        autocast_dtype: run forward and loss under ``torch.autocast`` in this dtype (None: full precision).
+        scaler: a gradient scaler (fp16), or None.
 
     Returns:
-        The loss before the update.
+        The loss before the update (the mean over processes).
 
     Raises:
         ValueError: a non-finite loss (naming the samples), before any update.
     """
     from geomvs_models.losses import transmvsnet_loss
 
-    outputs = model(batch["imgs"], batch["proj_matrices"], batch["depth_values"])
-    loss = transmvsnet_loss(
-        _stage_outputs(outputs), [batch["depth"][key] for key in _STAGES], [batch["mask"][key] for key in _STAGES],
-        stage_weights=stage_weights, gamma=gamma,
-    )
-    if not torch.isfinite(loss):
-        raise ValueError(f"non-finite loss {loss.item()} (samples {batch.get('filename')})")
+    device_type = batch["imgs"].device.type
+    with torch.autocast(device_type, dtype=autocast_dtype, enabled=autocast_dtype is not None):
+        outputs = model(batch["imgs"], batch["proj_matrices"], batch["depth_values"])
+        loss = transmvsnet_loss(
+            _stage_outputs(outputs), [batch["depth"][key] for key in _STAGES], [batch["mask"][key] for key in _STAGES],
+            stage_weights=stage_weights, gamma=gamma,
+        )
+    world = _world()
+    finite = bool(torch.isfinite(loss.detach()))
+    if world > 1:
+        flag = torch.tensor([float(finite)], device=loss.device)
+        dist.all_reduce(flag, op=dist.ReduceOp.MIN)
+        finite = bool(flag.item())
+    if not finite:
+        raise ValueError(f"non-finite loss {loss.item()} on this or another process (samples {batch.get('filename')})")
     optimizer.zero_grad(set_to_none=True)
-    loss.backward()
-    optimizer.step()
-    return float(loss.detach())
+    if scaler is not None:
+        scaler.scale(loss).backward()
+        scaler.step(optimizer)
+        scaler.update()
+    else:
+        loss.backward()
+        optimizer.step()
+    value = loss.detach().float()
+    if world > 1:
+        value = value.reshape(1).clone()
+        dist.all_reduce(value)
+        value = value / world
+    return float(value)
+
+
+@torch.no_grad()
+def validate(
+    model: torch.nn.Module,
+    dataset: torch.utils.data.Dataset,
+    *,
+    device: torch.device | str = "cpu",
+    max_samples: int | None = None,
+    autocast_dtype: torch.dtype | None = None,
+    thresholds: Sequence[float] = (2.0, 4.0, 8.0),
+) -> dict:
+    """Depth metrics of the finest stage over a training-layout data set (model in eval mode, then restored).
+
+    Pixels are pooled over the samples (``mask`` of the finest stage); errors are in depth units (mm for
+    DTU), thresholds too, like the official ``thres2mm`` / ``thres4mm`` / ``thres8mm`` scores.
+
+    Returns:
+        ``{"mae", "rmse", "within_threshold": {t: percent}, "num_valid", "samples"}``.
+    """
+    from geomvs.metrics import depth_metrics
+
+    was_training = model.training
+    model.eval()
+    count = len(dataset) if max_samples is None else min(len(dataset), max_samples)
+    loader = DataLoader(torch.utils.data.Subset(dataset, range(count)), batch_size=1)
+    abs_sum = square_sum = 0.0
+    within = {float(t): 0.0 for t in thresholds}
+    valid = 0
+    try:
+        for batch in loader:
+            batch = _to_device(batch, torch.device(device))
+            with torch.autocast(batch["imgs"].device.type, dtype=autocast_dtype, enabled=autocast_dtype is not None):
+                outputs = model(batch["imgs"], batch["proj_matrices"], batch["depth_values"])
+            mask = batch["mask"]["stage3"] > 0.5
+            if not mask.any():
+                continue
+            scores = depth_metrics(outputs["depth"].float(), batch["depth"]["stage3"], mask, thresholds=thresholds)
+            n = scores.num_valid
+            valid += n
+            abs_sum += scores.mae * n
+            square_sum += scores.rmse**2 * n
+            for t, percent in scores.within_threshold.items():
+                within[float(t)] += percent * n
+    finally:
+        model.train(was_training)
+    if valid == 0:
+        raise ValueError(f"validation: none of the {count} samples has a valid ground-truth pixel")
+    return {"mae": abs_sum / valid, "rmse": math.sqrt(square_sum / valid),
+            "within_threshold": {t: value / valid for t, value in within.items()}, "num_valid": valid,
+            "samples": count}
 
 
 def train(config: TrainConfig, *, resume: bool = False) -> TrainResult:
     """Train TransMVSNet on a DTU-layout training set; with ``resume``, continue from ``{out}/last.ckpt``.
 
+    Under ``torchrun`` (``WORLD_SIZE`` > 1) it joins the process group (or uses one already set up),
+    trains with ``DistributedDataParallel`` and leaves the group as it found it.
+
     Args:
         config: the options.
-        resume: restore model, optimiser, scheduler, RNG states and step from ``{out}/last.ckpt``
-            and continue exactly where it stopped (log lines of later steps are dropped).
+        resume: restore model, optimiser, scheduler, gradient scaler, RNG states and step from
+            ``{out}/last.ckpt`` and continue exactly where it stopped (log lines of later steps are dropped).
 
     Returns:
         The steps done in total and the paths written.
 
     Raises:
         FileNotFoundError: ``resume`` without ``{out}/last.ckpt``; missing data files.
-        ValueError: a data set with fewer samples than one batch.
+        ValueError: a data set with fewer samples than one batch per process; ``fp16`` on CPU.
     """
     previous = torch.are_deterministic_algorithms_enabled(), torch.is_deterministic_algorithms_warn_only_enabled()
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    joined = world > 1 and not dist.is_initialized()
+    device = _device(config, world)
+    if joined:
+        backend = config.backend or ("nccl" if device.type == "cuda" else "gloo")
+        dist.init_process_group(backend)
     # CUDA has ops without a deterministic kernel (and cuBLAS needs CUBLAS_WORKSPACE_CONFIG): warn there
-    on_cpu = (config.device or ("cuda" if torch.cuda.is_available() else "cpu")) == "cpu"
-    torch.use_deterministic_algorithms(config.deterministic, warn_only=not on_cpu)
+    torch.use_deterministic_algorithms(config.deterministic, warn_only=device.type != "cpu")
     try:
-        return _train(config, resume)
+        return _train(config, resume, device)
     finally:
         torch.use_deterministic_algorithms(previous[0], warn_only=previous[1])
+        if joined:
+            dist.destroy_process_group()
 
 
-def _train(config: TrainConfig, resume: bool) -> TrainResult:
+def _device(config: TrainConfig, world: int) -> torch.device:
+    if config.device is not None:
+        device = torch.device(config.device)
+    elif torch.cuda.is_available():
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")) if world > 1 else 0)
+    else:
+        device = torch.device("cpu")
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    if config.precision == "fp16" and device.type != "cuda":
+        raise ValueError(f"precision: fp16 needs a CUDA device (got {device}); use bf16 on CPU")
+    return device
+
+
+def _train(config: TrainConfig, resume: bool, device: torch.device) -> TrainResult:
     from tqdm.auto import tqdm
 
     from geomvs.visualize import save_png
     from geomvs_models.transmvsnet import TransMVSNet
 
+    rank, world = (dist.get_rank(), dist.get_world_size()) if dist.is_initialized() else (0, 1)
+    lead = rank == 0
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
-    log_path, last_path = out / "log.jsonl", out / "last.ckpt"
-    device = torch.device(config.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    log_path, last_path, val_path = out / "log.jsonl", out / "last.ckpt", out / "val.jsonl"
 
     dataset = DTUTrainDataset(config.data, config.scans, nviews=config.nviews, crop_size=tuple(config.crop_size),
                               lights=config.lights)
-    steps_per_epoch = len(dataset) // config.batch_size
+    steps_per_epoch = len(dataset) // (config.batch_size * world)
     if steps_per_epoch == 0:
-        raise ValueError(f"{config.data}: {len(dataset)} training samples, fewer than one batch of {config.batch_size}")
+        raise ValueError(f"{config.data}: {len(dataset)} training samples, fewer than one batch of "
+                         f"{config.batch_size} for each of {world} process(es)")
+    val_dataset = None
+    if config.val_scans is not None:
+        val_dataset = DTUTrainDataset(config.data, config.val_scans, nviews=config.nviews,
+                                      crop_size=tuple(config.crop_size), lights=(config.val_light,))
     total_steps = config.epochs * steps_per_epoch
     if config.max_steps is not None:
         total_steps = min(total_steps, config.max_steps)
+    autocast_dtype = _PRECISIONS[config.precision]
 
     torch.manual_seed(config.seed)
     np.random.seed(config.seed)
     random.seed(config.seed)
-    model = TransMVSNet().to(device)
+    model = TransMVSNet(config.model_config()).to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, betas=(0.9, 0.999),
                                  weight_decay=config.weight_decay)
     scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, milestones=list(config.milestones),
                                                      gamma=config.lr_gamma)
+    scaler = torch.amp.GradScaler(device.type) if config.precision == "fp16" else None
     step = 0
     if resume:
         if not last_path.is_file():
             raise FileNotFoundError(f"{last_path}: no checkpoint to resume from")
-        state = torch.load(last_path, map_location=device, weights_only=False)
+        state = torch.load(last_path, map_location=device, weights_only=True)
         model.load_state_dict(state["model"], strict=True)
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
+        if scaler is not None and "scaler" in state:
+            scaler.load_state_dict(state["scaler"])
         _set_rng_state(state["rng"])
         step = int(state["step"])
-        _truncate_log(log_path, step)
+        if lead:
+            _truncate_log(log_path, step)
+            if val_path.exists():
+                _truncate_log(val_path, step)
         _log.info("resumed %s at step %d", last_path, step)
-    elif log_path.exists():
-        log_path.unlink()  # a fresh run starts a fresh log
+    elif lead:
+        for path in (log_path, val_path):
+            path.unlink(missing_ok=True)  # a fresh run starts fresh logs
+    # Every process starts from rank 0's weights (equal anyway: same seed, same initialisation).
+    network = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
 
     saved = {"step": step if resume else -1}
 
-    def save(path: Path, epoch: int) -> Path:
+    def save(path: Path, epoch: int) -> None:
         if path == last_path:
             saved["step"] = step
-        return save_checkpoint_atomic(path, {
+        if not lead:
+            return
+        payload = {
             "model": model.state_dict(), "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-            "epoch": epoch, "step": step, "rng": _rng_state(),
-        })
+            "epoch": epoch, "step": step, "rng": _rng_state(), "model_config": asdict(model.config),
+        }
+        if scaler is not None:
+            payload["scaler"] = scaler.state_dict()
+        save_checkpoint_atomic(path, payload)
 
-    model.train()
-    bar = tqdm(total=total_steps, initial=step, desc="train", disable=not config.progress, dynamic_ncols=True)
-    with open(log_path, "a") as log:
+    def run_validation(epoch: int) -> None:
+        if lead:
+            scores = validate(model, val_dataset, device=device, max_samples=config.val_max_samples,
+                              autocast_dtype=autocast_dtype)
+            with open(val_path, "a") as file:
+                file.write(json.dumps({"step": step, "epoch": epoch, **scores}) + "\n")
+            _log.info("validation after epoch %d: MAE %.4f, within %s", epoch, scores["mae"],
+                      scores["within_threshold"])
+        if world > 1:
+            dist.barrier()
+
+    network.train()
+    bar = tqdm(total=total_steps, initial=step, desc="train", disable=not (config.progress and lead),
+               dynamic_ncols=True)
+    with open(log_path, "a") if lead else contextlib.nullcontext() as log:
         while step < total_steps:
             epoch, offset = divmod(step, steps_per_epoch)
-            loader = DataLoader(
-                dataset, batch_size=config.batch_size, drop_last=True, num_workers=config.num_workers,
-                sampler=_EpochSampler(len(dataset), config.seed, epoch, offset * config.batch_size),
-            )
+            sampler = _EpochSampler(len(dataset), config.seed, epoch, offset * config.batch_size, rank=rank,
+                                    world=world, length=steps_per_epoch * config.batch_size)
+            loader = DataLoader(dataset, batch_size=config.batch_size, drop_last=True,
+                                num_workers=config.num_workers, sampler=sampler)
             for batch in loader:
                 batch = _to_device(batch, device)
-                value = training_step(model, optimizer, batch, stage_weights=config.stage_weights,
-                                      gamma=config.focal_gamma)
+                value = training_step(network, optimizer, batch, stage_weights=config.stage_weights,
+                                      gamma=config.focal_gamma, autocast_dtype=autocast_dtype, scaler=scaler)
                 step += 1
-                log.write(json.dumps({"step": step, "epoch": epoch, "loss": value,
-                                      "lr": optimizer.param_groups[0]["lr"]}) + "\n")
-                log.flush()
+                if lead:
+                    log.write(json.dumps({"step": step, "epoch": epoch, "loss": value,
+                                          "lr": optimizer.param_groups[0]["lr"]}) + "\n")
+                    log.flush()
                 bar.update(1)
                 bar.set_postfix(epoch=epoch, loss=f"{value:.4f}")
                 if step % steps_per_epoch == 0:
                     scheduler.step()  # the milestones count epochs
                     save(out / f"checkpoint_{epoch:06d}.ckpt", epoch)
                     save(last_path, epoch)
+                    if val_dataset is not None:
+                        run_validation(epoch)
                 elif config.save_every_steps and step % config.save_every_steps == 0:
                     save(last_path, epoch)
                 if step >= total_steps:
@@ -358,5 +559,8 @@ def _train(config: TrainConfig, resume: bool) -> TrainResult:
     if saved["step"] != step:
         save(last_path, (step - 1) // steps_per_epoch if step else 0)
     curve = out / "loss_curve.png"
-    save_png(curve, loss_curve_image([entry["loss"] for entry in _read_log(log_path)]))
+    if lead:
+        save_png(curve, loss_curve_image([entry["loss"] for entry in _read_log(log_path)]))
+    if world > 1:
+        dist.barrier()  # the files exist for every process when it returns
     return TrainResult(step, last_path, log_path, curve)

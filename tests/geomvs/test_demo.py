@@ -3,27 +3,61 @@
 import json
 
 import numpy as np
+import pytest
 import trimesh
 
 from geomvs.cli import main
+from geomvs.demo import DemoConfig, run_demo
 from geomvs.io import read_pfm
+
+TINY = ["--num-views", "4", "--height", "64", "--width", "80", "--num-depths", "48", "--num-sources", "2", "--quiet"]
 
 
 def test_demo_writes_every_output_and_sane_scores(tmp_path, capsys):
     out = tmp_path / "demo"
-    code = main(["demo", "--out", str(out), "--num-views", "4", "--height", "64", "--width", "80",
-                 "--num-depths", "48", "--num-sources", "2", "--quiet"])
+    code = main(["demo", "--out", str(out), *TINY])
     assert code == 0
     printed = capsys.readouterr().out
-    assert "accuracy" in printed and "MAE" in printed
+    assert "plane-sweep" in printed and "MAE" in printed
     scores = json.loads((out / "scores.json").read_text())
-    assert scores["fused_points"] > 1000
-    assert 0 < scores["point_cloud"]["accuracy"] < 20 and 0 < scores["point_cloud"]["completeness"] < 20
-    assert scores["depth"]["num_valid"] == 4 * 64 * 80
-    depth = read_pfm(out / "depth" / "00000000.pfm")
+    assert list(scores["methods"]) == ["plane-sweep"]
+    result = scores["methods"]["plane-sweep"]
+    assert result["fused_points"] > 1000
+    assert 0 < result["point_cloud"]["accuracy"] < 20 and 0 < result["point_cloud"]["completeness"] < 20
+    assert result["depth"]["num_valid"] == 4 * 64 * 80
+    depth = read_pfm(out / "plane-sweep" / "depth" / "00000000.pfm")
     assert depth.shape == (64, 80) and np.isfinite(depth).all()
-    cloud = trimesh.load(out / "fused.ply")
-    assert len(cloud.vertices) == scores["fused_points"]
-    previews = sorted(p.name for p in (out / "preview").iterdir())
+    cloud = trimesh.load(out / "plane-sweep" / "fused.ply")
+    assert len(cloud.vertices) == result["fused_points"]
+    previews = sorted(p.name for p in (out / "plane-sweep" / "preview").iterdir())
     assert previews == [f"{v:08d}.png" for v in range(4)] + ["fused_cloud.png"]
     assert (out / "pair.txt").read_text().startswith("4\n")
+    assert (out / "ground_truth.ply").is_file()
+
+
+def test_every_method_sees_the_same_inputs(tmp_path):
+    """Two methods: the ground truth echoed back scores perfectly, beside the plane sweep."""
+    seen = []
+
+    def oracle(images, cameras, depth_min, depth_max):
+        seen.append((images.shape, float(depth_min), float(depth_max)))
+        from geomvs.synthetic import random_scene, render
+
+        rendering = render(random_scene(0), cameras.intrinsics[0, :1].double(), cameras.extrinsics[0, :1].double(),
+                           cameras.height, cameras.width)
+        return rendering.depths.float(), rendering.mask.float()
+
+    config = DemoConfig(num_views=4, height=64, width=80, num_depths=48, num_sources=2)
+    from geomvs.demo import plane_sweep_method
+
+    scores = run_demo(tmp_path, config, methods={"oracle": oracle, "plane-sweep": plane_sweep_method(48)},
+                      progress=False)
+    assert list(scores["methods"]) == ["oracle", "plane-sweep"]
+    assert len(seen) == 4 and all(shape == (1, 3, 3, 64, 80) for shape, _, _ in seen)
+    assert scores["methods"]["oracle"]["depth"]["mae"] == pytest.approx(0.0, abs=1e-3)
+    assert scores["methods"]["oracle"]["depth"]["within_interval"][2.0] == pytest.approx(100.0)
+    assert scores["methods"]["plane-sweep"]["depth"]["mae"] > scores["methods"]["oracle"]["depth"]["mae"]
+    with pytest.raises(ValueError, match="methods"):
+        run_demo(tmp_path, config, methods={})
+    with pytest.raises(SystemExit, match="unknown"):
+        main(["demo", "--out", str(tmp_path / "x"), "--methods", "nope", *TINY])

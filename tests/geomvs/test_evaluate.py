@@ -62,3 +62,27 @@ def test_errors_name_the_missing_file(tmp_path):
         evaluate_depth_folder(tmp_path / "est", tmp_path / "gt")
     with pytest.raises(SystemExit):
         main(["evaluate"])
+
+
+def test_depth_folder_with_a_ground_truth_pattern(tmp_path, capsys):
+    """predict's ``{view:08d}.pfm`` against DTU's ``Depths_raw/depth_map_{view:04d}.pfm``."""
+    (tmp_path / "est").mkdir()
+    (tmp_path / "gt").mkdir()
+    for view, error in ((3, 1.0), (12, 5.0)):
+        gt = np.full((4, 6), 500.0, np.float32)
+        write_pfm(tmp_path / "gt" / f"depth_map_{view:04d}.pfm", gt)
+        write_pfm(tmp_path / "est" / f"{view:08d}.pfm", gt + error)
+    write_pfm(tmp_path / "gt" / "depth_map_0007.pfm", np.ones((4, 6), np.float32))  # no estimate: not scored
+    result = evaluate_depth_folder(tmp_path / "est", tmp_path / "gt", interval=2.0, gt_pattern="depth_map_{view:04d}.pfm")
+    assert result["maps"] == 2
+    assert result["depth"]["mae"] == pytest.approx(3.0)
+    assert result["depth"]["within_interval"][2.0] == pytest.approx(50.0)
+    code = main(["evaluate", "--depth-est", str(tmp_path / "est"), "--depth-gt", str(tmp_path / "gt"),
+                 "--depth-gt-pattern", "depth_map_{view:04d}.pfm", "--interval", "2"])
+    assert code == 0 and "MAE 3.0000" in capsys.readouterr().out
+    write_pfm(tmp_path / "est" / "00000009.pfm", np.ones((4, 6), np.float32))
+    with pytest.raises(FileNotFoundError, match="depth_map_0009.pfm"):
+        evaluate_depth_folder(tmp_path / "est", tmp_path / "gt", gt_pattern="depth_map_{view:04d}.pfm")
+    write_pfm(tmp_path / "est" / "notes.pfm", np.ones((4, 6), np.float32))
+    with pytest.raises(ValueError, match="notes.pfm"):
+        evaluate_depth_folder(tmp_path / "est", tmp_path / "gt", gt_pattern="depth_map_{view:04d}.pfm")

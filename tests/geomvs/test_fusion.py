@@ -36,6 +36,13 @@ def _surface_error(points):
     return np.abs(np.linalg.norm(points.astype(np.float64), axis=1) - RADIUS) / RADIUS
 
 
+def test_min_views_that_no_view_can_meet_is_an_error():
+    depths, images, k, e = _sphere(3, 16, 20)
+    # two sources per view; the geometric default (5, the official value for 10 sources) cannot be met
+    with pytest.raises(ValueError, match="at most 2 sources"):
+        fuse_depth_maps(depths, None, images, k, e, _all_pairs(3), progress=False)
+
+
 def test_smoke():
     depths, images, k, e = _sphere(3, 16, 20)
     cloud = fuse_depth_maps(depths, None, images, k, e, _all_pairs(3), min_views=1, progress=False)
@@ -196,7 +203,7 @@ def test_bad_inputs_raise():
     with pytest.raises(ValueError, match="confidences"):
         fuse_depth_maps(depths, depths[:, :5], images, k, e, pairs, progress=False)
     with pytest.raises(ValueError, match="out of range"):
-        fuse_depth_maps(depths, None, images, k, e, [(0, [3])], progress=False)
+        fuse_depth_maps(depths, None, images, k, e, [(0, [3])], min_views=1, progress=False)
     with pytest.raises(ValueError, match="method"):
         fuse_depth_maps(depths, None, images, k, e, pairs, method="gipuma", progress=False)
     with pytest.raises(ValueError, match="average"):
@@ -208,8 +215,8 @@ def test_bad_inputs_raise():
         return FusionView(depths[i] if i else depths[i][:, :10], k[i], e[i])
 
     with pytest.raises(ValueError, match="view 1: depth"):
-        fuse_views(uneven, [(0, [1])], progress=False)
+        fuse_views(uneven, [(0, [1])], min_views=1, progress=False)
     with pytest.raises(ValueError, match="view 2: intrinsics"):
-        fuse_views(lambda i: FusionView(depths[i], k[i][:2], e[i]), [(2, [0])], progress=False)
+        fuse_views(lambda i: FusionView(depths[i], k[i][:2], e[i]), [(2, [0])], min_views=1, progress=False)
     with pytest.raises(ValueError, match="view 0: expected a FusionView"):
-        fuse_views(lambda i: depths[i], [(0, [1])], progress=False)
+        fuse_views(lambda i: depths[i], [(0, [1])], min_views=1, progress=False)

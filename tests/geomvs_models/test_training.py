@@ -39,12 +39,16 @@ def _log(path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines()]
 
 
-def test_training_step_decreases_loss_on_one_sample(synthetic):
+def _one_sample_setup(synthetic):
+    """A fresh model (seed 0), its Adam and the first training sample as a batch."""
     dataset = DTUTrainDataset(synthetic.training_root, synthetic.train_list, nviews=3, crop_size=CROP)
-    batch = default_collate([dataset[0]])
     torch.manual_seed(0)
     model = TransMVSNet()
-    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    return model, torch.optim.Adam(model.parameters(), lr=1e-3), default_collate([dataset[0]])
+
+
+def test_training_step_decreases_loss_on_one_sample(synthetic):
+    model, optimizer, batch = _one_sample_setup(synthetic)
     losses = [training_step(model, optimizer, batch) for _ in range(8)]
     assert all(math.isfinite(loss) for loss in losses)
     assert losses[-1] < 0.8 * losses[0]
@@ -56,8 +60,8 @@ def test_train_log_checkpoints_and_curve(synthetic, tmp_path):
     entries = _log(result.log)
     assert [entry["step"] for entry in entries] == [1, 2, 3]
     assert all(math.isfinite(entry["loss"]) and entry["lr"] == 1e-3 for entry in entries)
-    state = torch.load(result.checkpoint, weights_only=False)
-    assert set(state) == {"model", "optimizer", "scheduler", "epoch", "step", "rng"}
+    state = torch.load(result.checkpoint, weights_only=True)  # plain types: loadable without pickled code
+    assert set(state) == {"model", "optimizer", "scheduler", "epoch", "step", "rng", "model_config"}
     assert state["step"] == 3 and set(state["rng"]) == {"torch", "numpy", "python"}
     TransMVSNet().load_state_dict(state["model"], strict=True)
     assert result.curve.is_file() and result.curve.stat().st_size > 0
@@ -71,7 +75,7 @@ def test_epoch_checkpoint_and_schedule(synthetic, tmp_path):
     assert (tmp_path / "checkpoint_000000.ckpt").is_file() and (tmp_path / "checkpoint_000001.ckpt").is_file()
     assert [entry["lr"] for entry in _log(result.log)] == [1e-3, 1e-3, 5e-4, 5e-4]
     assert [entry["epoch"] for entry in _log(result.log)] == [0, 0, 1, 1]
-    state = torch.load(tmp_path / "checkpoint_000000.ckpt", weights_only=False)
+    state = torch.load(tmp_path / "checkpoint_000000.ckpt", weights_only=True)
     assert state["epoch"] == 0 and state["step"] == 2
 
 
@@ -90,6 +94,48 @@ def test_resume_equals_uninterrupted(synthetic, tmp_path):
     losses_b = [entry["loss"] for entry in _log(resumed.log)]
     assert len(losses_b) == 4
     np.testing.assert_allclose(losses_b, losses_a, rtol=0, atol=1e-6)
+
+
+def test_model_options_travel_with_the_checkpoint(synthetic, tmp_path):
+    from geomvs_models.inference import load_transmvsnet
+
+    result = train(_config(synthetic, tmp_path, max_steps=1, model={"num_depths": [16, 8, 8], "cost_channels": [8, 8, 4]}))
+    model = load_transmvsnet(result.checkpoint)  # strict load into the saved configuration
+    assert model.config.num_depths == (16, 8, 8) and model.config.cost_channels == (8, 8, 4)
+    with pytest.raises(ValueError, match="unknown TransMVSNet options"):
+        _config(synthetic, tmp_path, model={"depths": [8, 8, 8]})
+
+
+def test_validation_scores_the_finest_stage(synthetic, tmp_path):
+    from geomvs_models.training import validate
+
+    # 5 samples (5 views x 1 light), 2 per epoch-step: 2 epochs of 2 steps, validation after each epoch
+    result = train(_config(synthetic, tmp_path, epochs=2, batch_size=2, lights=(0,), val_scans=synthetic.train_list,
+                           val_light=0, val_max_samples=2))
+    entries = _log(tmp_path / "val.jsonl")
+    assert [(entry["epoch"], entry["step"]) for entry in entries] == [(0, 2), (1, 4)]
+    assert all(entry["samples"] == 2 and entry["num_valid"] > 0 and entry["mae"] > 0 for entry in entries)
+    # validate() pools pixels: a model that returns the ground truth scores 0
+    dataset = DTUTrainDataset(synthetic.training_root, synthetic.train_list, nviews=3, crop_size=CROP, lights=(0,))
+
+    class Oracle(torch.nn.Module):
+        def forward(self, imgs, proj_matrices, depth_values):
+            return {"depth": self.truth}
+
+    oracle = Oracle()
+    oracle.truth = default_collate([dataset[0]])["depth"]["stage3"]
+    scores = validate(oracle, torch.utils.data.Subset(dataset, [0]))
+    assert scores["mae"] == 0 and scores["within_threshold"][2.0] == 100.0
+    assert result.steps == 4
+
+
+def test_bf16_step_on_cpu(synthetic):
+    model, optimizer, batch = _one_sample_setup(synthetic)
+    loss = training_step(model, optimizer, batch, autocast_dtype=torch.bfloat16)
+    assert math.isfinite(loss)
+    with pytest.raises(ValueError, match="fp16 needs a CUDA device"):
+        train(TrainConfig(synthetic.training_root, synthetic.train_list, "unused", device="cpu", precision="fp16",
+                          crop_size=CROP))
 
 
 def test_resume_without_checkpoint(synthetic, tmp_path):

@@ -11,6 +11,7 @@ import torch
 import trimesh
 
 from geomvs.cameras import pixel_transform
+from geomvs.cli import main
 from geomvs.data import DTUTestDataset, DTUTrainDataset, write_synthetic_dtu
 from geomvs.io import read_cam_txt, read_pair_txt, read_pfm
 from geomvs.synthetic import render
@@ -127,6 +128,13 @@ def test_deterministic(tmp_path):
     assert len(names) > 30
     _, mismatch, errors = filecmp.cmpfiles(tmp_path / "a", tmp_path / "b", names, shallow=False)
     assert not mismatch and not errors
+    # The command writes the same files.
+    assert main(["synthetic", "--out", str(tmp_path / "cli"), "--scans", "1-2", "--views", "3", "--seed", "1",
+                 "--train-size", "16", "20", "--lights", "2", "--test-light", "1", "--num-points", "3000"]) == 0
+    _, mismatch, errors = filecmp.cmpfiles(tmp_path / "a", tmp_path / "cli", names, shallow=False)
+    assert not mismatch and not errors
+    with pytest.raises(SystemExit, match="1-x"):
+        main(["synthetic", "--out", str(tmp_path / "bad"), "--scans", "1-x"])
     other = write_synthetic_dtu(tmp_path / "c", **{**kwargs, "seed": 2})
     assert not torch.equal(other.extrinsics, first.extrinsics)
 
