@@ -1,0 +1,85 @@
+#!/usr/bin/env bash
+# Train TransMVSNet on procedural scenes and compare it with the plane-sweep baseline on held-out scenes.
+#
+# Every step is a `geomvs` command; the run is deterministic (same seed, same machine, same loss curve).
+# On the 2-core CPU of the README this takes about an hour and a half, most of it training.
+#
+#   bash experiments/synthetic_transmvsnet.sh [WORK_DIR]     (default: out/synthetic_transmvsnet)
+#
+# Stages (each skipped when its output exists, so an interrupted run can be started again; a larger
+# STEPS=N continues the training exactly from its last checkpoint and predicts again):
+#   1. data:     32 training scans (DTU training layout, 128x160) and 4 held-out scans 101-104 never seen in
+#                training (DTU testing layout, 128x160, ground-truth depth, point clouds, observation masks)
+#   2. train:    1100 steps of batch 2 (2200 samples, a quarter of one epoch), 3 views, 128x160 crops,
+#                Adam lr 5e-4 (the official 1e-3 is for 8 GPUs; lower for batch 2), the official loss
+#   3. predict:  TransMVSNet and the plane sweep on the same held-out scans, views and pairs (5 views)
+#   4. fuse:     the same geometric fusion for both (confidence > 0.3, 2 of the 4 sources agreeing)
+#   5. evaluate: depth (finest stage) and point cloud per scan -> {WORK_DIR}/comparison.json
+set -euo pipefail
+work=${1:-out/synthetic_transmvsnet}
+steps=${STEPS:-1100}
+mkdir -p "$work"
+
+if [ ! -f "$work/train_data/lists/train.txt" ]; then
+  geomvs synthetic --out "$work/train_data" --scans 1-32 --train-size 128 160 --num-points 200000 --seed 0
+fi
+if [ ! -f "$work/test_data/lists/test.txt" ]; then
+  geomvs synthetic --out "$work/test_data" --scans 101-104 --train-size 64 80 --raw-size 128 160 --seed 0
+fi
+
+if [ ! -f "$work/train/done-$steps" ]; then
+  resume=()
+  [ -f "$work/train/last.ckpt" ] && resume=(--resume)
+  geomvs train --data "$work/train_data/dtu_training" --list "$work/train_data/lists/train.txt" \
+    --out "$work/train" --nviews 3 --crop 128 160 --batch-size 2 --lr 5e-4 --max-steps "$steps" \
+    --save-every-steps 100 --seed 1 --device cpu "${resume[@]}"
+  touch "$work/train/done-$steps"
+fi
+
+for method in transmvsnet plane-sweep; do
+  out="$work/predict/$method"
+  marker="$out/done"
+  [ "$method" = transmvsnet ] && marker="$out/done-$steps"  # new weights, new predictions
+  if [ ! -f "$marker" ]; then
+    rm -rf "$out"
+    checkpoint=()
+    [ "$method" = transmvsnet ] && checkpoint=(--checkpoint "$work/train/last.ckpt")
+    geomvs predict --layout dtu-test --data "$work/test_data/dtu_testing" --list "$work/test_data/lists/test.txt" \
+      --out "$out" --estimator "$method" "${checkpoint[@]}" --nviews 5
+    geomvs fuse --out "$out" --method geometric --min-views 2  # 4 sources per view (5 views)
+    touch "$marker"
+  fi
+  for scan in $(cat "$work/test_data/lists/test.txt"); do
+    number=${scan#scan}
+    # The testing cameras' depth line is 'min interval 192 max'; the loader widens the interval by 1.06.
+    interval=$(awk 'NR == 12 { print $2 * 1.06 }' "$work/test_data/dtu_testing/$scan/cams/00000000_cam.txt")
+    geomvs evaluate --depth-est "$out/$scan/depth_est" --depth-gt "$work/test_data/dtu_training/Depths_raw/$scan" \
+      --depth-gt-pattern 'depth_map_{view:04d}.pfm' --interval "$interval" \
+      --pred "$out/$scan.ply" --gt "$work/test_data/Points/stl/stl$(printf %03d "$number")_total.ply" \
+      --json "$out/$scan.scores.json"
+  done
+done
+
+python - "$work" <<'PY'
+import json, statistics, sys
+from pathlib import Path
+
+work = Path(sys.argv[1])
+scans = (work / "test_data/lists/test.txt").read_text().split()
+table = {}
+for method in ("transmvsnet", "plane-sweep"):
+    scores = [json.loads((work / "predict" / method / f"{scan}.scores.json").read_text()) for scan in scans]
+    table[method] = {
+        "mae_mm": statistics.mean(s["depth_maps"]["depth"]["mae"] for s in scores),
+        "within_2_intervals_pct": statistics.mean(s["depth_maps"]["depth"]["within_interval"]["2.0"] for s in scores),
+        "accuracy_mm": statistics.mean(s["point_cloud"]["dtu"]["accuracy"] for s in scores),
+        "completeness_mm": statistics.mean(s["point_cloud"]["dtu"]["completeness"] for s in scores),
+        "overall_mm": statistics.mean(s["point_cloud"]["dtu"]["overall"] for s in scores),
+        "per_scan": dict(zip(scans, scores)),
+    }
+(work / "comparison.json").write_text(json.dumps(table, indent=2))
+print(f"{'method':<12} {'MAE mm':>8} {'<2 int %':>9} {'acc mm':>8} {'comp mm':>8} {'overall mm':>10}")
+for method, row in table.items():
+    print(f"{method:<12} {row['mae_mm']:8.2f} {row['within_2_intervals_pct']:9.1f} {row['accuracy_mm']:8.3f} "
+          f"{row['completeness_mm']:8.3f} {row['overall_mm']:10.3f}")
+PY
