@@ -2,7 +2,7 @@
 # Train TransMVSNet on procedural scenes and compare it with the plane-sweep baseline on held-out scenes.
 #
 # Every step is a `geomvs` command; the run is deterministic (same seed, same machine, same loss curve).
-# On the 2-core CPU of the README this takes about an hour and a half, most of it training.
+# On the 2-core CPU of the README this takes about two and a half hours, most of it training.
 #
 #   bash experiments/synthetic_transmvsnet.sh [WORK_DIR]     (default: out/synthetic_transmvsnet)
 #
@@ -10,14 +10,17 @@
 # STEPS=N continues the training exactly from its last checkpoint and predicts again):
 #   1. data:     32 training scans (DTU training layout, 128x160) and 4 held-out scans 101-104 never seen in
 #                training (DTU testing layout, 128x160, ground-truth depth, point clouds, observation masks)
-#   2. train:    1100 steps of batch 2 (2200 samples, a quarter of one epoch), 3 views, 128x160 crops,
-#                Adam lr 5e-4 (the official 1e-3 is for 8 GPUs; lower for batch 2), the official loss
+#   2. train:    3600 steps of batch 2 (7200 samples, two thirds of one epoch), 3 views, 128x160 crops,
+#                Adam lr 5e-4 (the official 1e-3 is for 8 GPUs; lower for batch 2) without warm-up, halved
+#                at steps 2800 and 3300 (the official epoch milestones lie beyond so short a run), the
+#                official loss
 #   3. predict:  TransMVSNet and the plane sweep on the same held-out scans, views and pairs (5 views)
-#   4. fuse:     the same geometric fusion for both (confidence > 0.3, 2 of the 4 sources agreeing)
+#   4. fuse:     the same geometric fusion for both (confidence > 0.3, 5 of the 10 sources of the data
+#                set's pair.txt agreeing: the official rule)
 #   5. evaluate: depth (finest stage) and point cloud per scan -> {WORK_DIR}/comparison.json
 set -euo pipefail
 work=${1:-out/synthetic_transmvsnet}
-steps=${STEPS:-1100}
+steps=${STEPS:-3600}
 mkdir -p "$work"
 
 if [ ! -f "$work/train_data/lists/train.txt" ]; then
@@ -32,7 +35,7 @@ if [ ! -f "$work/train/done-$steps" ]; then
   [ -f "$work/train/last.ckpt" ] && resume=(--resume)
   geomvs train --data "$work/train_data/dtu_training" --list "$work/train_data/lists/train.txt" \
     --out "$work/train" --nviews 3 --crop 128 160 --batch-size 2 --lr 5e-4 --max-steps "$steps" \
-    --save-every-steps 100 --seed 1 --device cpu "${resume[@]}"
+    --warmup-steps 0 --milestone-steps 2800 3300 --save-every-steps 100 --seed 1 --device cpu "${resume[@]}"
   touch "$work/train/done-$steps"
 fi
 
@@ -46,7 +49,7 @@ for method in transmvsnet plane-sweep; do
     [ "$method" = transmvsnet ] && checkpoint=(--checkpoint "$work/train/last.ckpt")
     geomvs predict --layout dtu-test --data "$work/test_data/dtu_testing" --list "$work/test_data/lists/test.txt" \
       --out "$out" --estimator "$method" "${checkpoint[@]}" --nviews 5
-    geomvs fuse --out "$out" --method geometric --min-views 2  # 4 sources per view (5 views)
+    geomvs fuse --out "$out" --method geometric
     touch "$marker"
   fi
   for scan in $(cat "$work/test_data/lists/test.txt"); do

@@ -118,10 +118,16 @@ def _dataset(args: argparse.Namespace):
 
 
 def _predict(args: argparse.Namespace, estimators: dict) -> int:
+    import torch
+
     from geomvs.pipeline import predict_dataset
 
     if args.estimator not in estimators:
         raise SystemExit(f"geomvs predict: --estimator must be one of {sorted(estimators)}, got {args.estimator!r}")
+    if args.depth_chunk is not None and args.depth_chunk < 1:
+        raise SystemExit(f"geomvs predict: --depth-chunk must be a positive integer, got {args.depth_chunk}")
+    if args.device is None:
+        args.device = "cuda" if torch.cuda.is_available() else "cpu"
     estimator = estimators[args.estimator](args)
     folders = predict_dataset(_dataset(args), estimator, args.out, progress=not args.quiet)
     print(f"wrote depth maps of {len(folders)} scan(s) under {args.out}")
@@ -142,7 +148,7 @@ def _plane_sweep(args: argparse.Namespace):
 
     if args.checkpoint:
         raise SystemExit("geomvs predict: --checkpoint needs a learned --estimator")
-    return plane_sweep_estimator(num_depths=args.num_depths)
+    return plane_sweep_estimator(num_depths=args.num_depths, device=args.device)
 
 
 def build_parser(
@@ -221,6 +227,9 @@ def build_parser(
     predict.add_argument("--max-h", type=int, default=None, help="resize to fit this height (multiple of 32)")
     predict.add_argument("--max-w", type=int, default=None, help="resize to fit this width (multiple of 32)")
     predict.add_argument("--num-depths", type=int, default=128, help="plane-sweep hypotheses")
+    predict.add_argument("--device", help="cpu, cuda, cuda:1, ... (default: cuda when available)")
+    predict.add_argument("--depth-chunk", type=int, help="learned estimators: hypotheses warped at a time per cost "
+                         "volume; bounds memory at high resolution, same depth (default: all at once)")
     predict.add_argument("--quiet", action="store_true", help="no progress bars")
     predict.set_defaults(run=lambda args: _predict(args, estimators))
 

@@ -7,7 +7,7 @@
     {out}/{scan}/cams/{ref:08d}_cam.txt       the camera of that depth map (K at its resolution)
     {out}/{scan}/images/{ref:08d}.jpg         the reference image at that resolution
     {out}/{scan}/preview/{ref:08d}.png        image | depth | confidence, colour-mapped
-    {out}/{scan}/pair.txt                     the view selection used
+    {out}/{scan}/pair.txt                     the data set's view selection (see predict_dataset)
 
 and ``fuse`` reads that layout back, view by view, into ``{out}/{scan}.ply``. The depth estimator is any
 callable from a batched official-layout sample to ``(depth (B, H, W), confidence (B, H, W))``; this
@@ -40,14 +40,18 @@ log = logging.getLogger(__name__)
 DepthEstimator = Callable[[dict], tuple[torch.Tensor, torch.Tensor]]
 
 
-def plane_sweep_estimator(*, num_depths: int = 128, window: int = 9) -> DepthEstimator:
-    """The weight-free baseline as a :data:`DepthEstimator` (hypotheses span the sample's depth range)."""
+def plane_sweep_estimator(*, num_depths: int = 128, window: int = 9,
+                          device: str | torch.device | None = None) -> DepthEstimator:
+    """The weight-free baseline as a :data:`DepthEstimator` (hypotheses span the sample's depth range).
+
+    ``device``: where it runs (None: where the batch is); the maps come back on that device.
+    """
 
     def estimate(batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
-        images = batch["imgs"]
-        proj = batch["proj_matrices"]["stage3"]
+        images = batch["imgs"].to(device)
+        proj = batch["proj_matrices"]["stage3"].to(device)
         cameras = MultiViewCameras.from_proj_matrices(proj, *images.shape[-2:])
-        values = batch["depth_values"]
+        values = batch["depth_values"].to(device)
         result = plane_sweep_depth(
             images, cameras, values[:, 0], values[:, -1], num_depths=num_depths, window=window
         )
@@ -65,6 +69,12 @@ def predict_dataset(
 ) -> list[Path]:
     """Run ``estimator`` on every sample and write the output layout (see the module docstring).
 
+    ``pair.txt`` lists, for every predicted reference view, the sources of the data set's own
+    selection when the dataset exposes it (``dataset.pairs``: scan -> :class:`~geomvs.io.ViewPair`
+    entries, as the loaders of :mod:`geomvs.data` do), else the sources the sample used. The official
+    fusion checks each depth map against all the sources of the data set's ``pair.txt`` (10 on DTU),
+    not only the ``nviews - 1`` the network saw, and :func:`fuse_scan` does the same.
+
     Args:
         dataset: yields official-layout samples (``imgs``, ``proj_matrices``, ``depth_values``,
             ``filename`` ``"{scan}/{}/{ref:08d}{}"``, ``view_ids``), e.g. the loaders of :mod:`geomvs.data`.
@@ -77,6 +87,7 @@ def predict_dataset(
     """
     out = Path(out_dir)
     pairs: dict[str, list[ViewPair]] = {}
+    selection: dict[str, list[ViewPair]] = getattr(dataset, "pairs", None) or {}
     loader = torch.utils.data.DataLoader(dataset, batch_size=1, shuffle=False)
     for batch in tqdm(loader, desc="predict", unit="view", disable=not progress):
         with torch.inference_mode():
@@ -100,8 +111,11 @@ def predict_dataset(
         span = {"vmin": float(values[0]), "vmax": float(values[-1])}
         preview = [image, colorize(depth_map, **span), colorize(conf_map, vmin=0.0, vmax=1.0)]
         save_png(folder / "preview" / f"{ref:08d}.png", np.concatenate(preview, axis=1))
-        sources = [int(v) for v in batch["view_ids"][0, 1:]]
-        pairs.setdefault(scan, []).append(ViewPair(ref, sources, [1.0] * len(sources)))
+        entry = next((e for e in selection.get(scan, ()) if e.ref_view == ref), None)
+        if entry is None:
+            sources = [int(v) for v in batch["view_ids"][0, 1:]]
+            entry = ViewPair(ref, sources, [1.0] * len(sources))
+        pairs.setdefault(scan, []).append(entry)
     for scan, entries in pairs.items():
         write_pair_txt(out / scan / "pair.txt", entries)
     return [out / scan for scan in pairs]

@@ -18,7 +18,7 @@ __all__ = ["main"]
 def _transmvsnet(args: argparse.Namespace):
     from geomvs_models.inference import transmvsnet_estimator
 
-    return transmvsnet_estimator(args.checkpoint)
+    return transmvsnet_estimator(args.checkpoint, device=args.device, depth_chunk=args.depth_chunk)
 
 
 def _transmvsnet_demo(args: argparse.Namespace, config):
@@ -51,6 +51,8 @@ def _train(args: argparse.Namespace) -> int:
         "data": args.data, "scans": args.list, "out": args.out, "epochs": args.epochs,
         "batch_size": args.batch_size, "nviews": args.nviews, "crop_size": tuple(args.crop) if args.crop else None,
         "lr": args.lr, "weight_decay": args.weight_decay, "milestones": tuple(args.milestones) if args.milestones else None,
+        "milestone_steps": tuple(args.milestone_steps) if args.milestone_steps else None,
+        "warmup_steps": args.warmup_steps,
         "stage_weights": tuple(args.stage_weights) if args.stage_weights else None, "focal_gamma": args.focal_gamma,
         "seed": args.seed, "save_every_steps": args.save_every_steps, "max_steps": args.max_steps,
         "num_workers": args.num_workers, "device": args.device, "precision": args.precision,
@@ -58,7 +60,7 @@ def _train(args: argparse.Namespace) -> int:
         "val_max_samples": args.val_max_samples, "backend": args.backend,
     }
     options.update({key: value for key, value in overrides.items() if value is not None})
-    for key in ("crop_size", "milestones", "stage_weights", "lights"):
+    for key in ("crop_size", "milestones", "milestone_steps", "stage_weights", "lights"):
         if key in options:
             options[key] = tuple(options[key])
     missing = [name for name in ("data", "scans", "out") if name not in options]
@@ -92,6 +94,8 @@ def _add_train(commands) -> None:
     train.add_argument("--lr", type=float, help="learning rate (default: 1e-3)")
     train.add_argument("--weight-decay", type=float, help="Adam weight decay (default: 1e-4)")
     train.add_argument("--milestones", type=int, nargs="+", help="epochs halving the lr (default: 6 8 12)")
+    train.add_argument("--milestone-steps", type=int, nargs="+", help="also halve the lr at these steps (default: none)")
+    train.add_argument("--warmup-steps", type=int, help="linear lr warm-up from 1/3 over N steps (default: 500)")
     train.add_argument("--stage-weights", type=float, nargs=3, help="loss weight per stage (default: 1 1 1)")
     train.add_argument("--focal-gamma", type=float, help="focal loss gamma (default: 0, cross entropy)")
     train.add_argument("--seed", type=int, help="seed (default: 1)")

@@ -36,29 +36,36 @@ def shipped_checkpoint() -> Path:
     return SHIPPED_CHECKPOINT
 
 
-def load_transmvsnet(checkpoint: str | Path | None = None, *, device: str | torch.device = "cpu") -> TransMVSNet:
+def load_transmvsnet(checkpoint: str | Path | None = None, *, device: str | torch.device = "cpu",
+                     depth_chunk: int | None = None) -> TransMVSNet:
     """TransMVSNet in eval mode with the weights of ``checkpoint`` (``strict=True``; None: the shipped ones).
 
     The model options saved with the checkpoint by ``geomvs train`` are used; files without them (the
-    official ones) get the official configuration.
+    official ones) get the official configuration. ``depth_chunk`` (hypotheses warped at a time while
+    building each cost volume; None: all) bounds the memory of high-resolution inference without
+    changing the result.
     """
     if checkpoint is None:
         checkpoint = shipped_checkpoint()
         _log.info("TransMVSNet weights: %s (trained on synthetic scenes, not the published DTU model)", checkpoint)
     state_dict, options = read_checkpoint(checkpoint)
-    config = TransMVSNetConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in (options or {}).items()})
+    options = {k: tuple(v) if isinstance(v, list) else v for k, v in (options or {}).items()}
+    if depth_chunk is not None:
+        options["depth_chunk"] = int(depth_chunk)
+    config = TransMVSNetConfig(**options)
     model = TransMVSNet(config)
     model.load_state_dict(state_dict, strict=True)
     return model.to(device).eval()
 
 
-def transmvsnet_estimator(checkpoint: str | Path | None = None, *, device: str = "cpu") -> DepthEstimator:
+def transmvsnet_estimator(checkpoint: str | Path | None = None, *, device: str | torch.device = "cpu",
+                          depth_chunk: int | None = None) -> DepthEstimator:
     """TransMVSNet (:func:`load_transmvsnet`) as a :data:`~geomvs.pipeline.DepthEstimator`.
 
     The returned callable takes a batched official-layout sample and returns the finest stage's
-    ``(depth, photometric_confidence)``, each `(B, H, W)`.
+    ``(depth, photometric_confidence)``, each `(B, H, W)`, on ``device``.
     """
-    model = load_transmvsnet(checkpoint, device=device)
+    model = load_transmvsnet(checkpoint, device=device, depth_chunk=depth_chunk)
 
     def estimate(batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
         proj = {key: value.to(device) for key, value in batch["proj_matrices"].items()}
@@ -68,13 +75,14 @@ def transmvsnet_estimator(checkpoint: str | Path | None = None, *, device: str =
     return estimate
 
 
-def transmvsnet_method(checkpoint: str | Path | None = None, *, device: str = "cpu"):
+def transmvsnet_method(checkpoint: str | Path | None = None, *, device: str | torch.device = "cpu",
+                       depth_chunk: int | None = None):
     """TransMVSNet (:func:`load_transmvsnet`) as a :data:`geomvs.demo.DemoMethod`.
 
     The callable maps ``(images (1, V, 3, H, W), cameras, depth_min (1,), depth_max (1,))`` to the finest
     stage's ``(depth, confidence)``, each `(1, H, W)`, through :meth:`TransMVSNet.estimate`.
     """
-    model = load_transmvsnet(checkpoint, device=device)
+    model = load_transmvsnet(checkpoint, device=device, depth_chunk=depth_chunk)
 
     def estimate(images: torch.Tensor, cameras: MultiViewCameras, depth_min: torch.Tensor, depth_max: torch.Tensor):
         out = model.estimate(images.to(device), cameras.to(device), depth_min.to(device), depth_max.to(device))

@@ -1,9 +1,11 @@
 """Training TransMVSNet on DTU-layout data: the official schedule, atomic checkpoints and exact resume.
 
-Adam (lr 1e-3, weight decay 1e-4), the learning rate halved at epochs 6, 8 and 12 (``MultiStepLR``
-stepped once per epoch), the official loss (:func:`~geomvs_models.losses.transmvsnet_loss`).
-Every step appends one JSON line to ``{out}/log.jsonl``; checkpoints hold model (official key layout),
-optimiser, scheduler, epoch, step and the torch / numpy / python RNG states and are written
+Adam (lr 1e-3, weight decay 1e-4) with the official schedule (``WarmupMultiStepLR`` stepped every
+iteration: a linear warm-up from a third of the rate over the first 500 steps, then the rate halved at
+epochs 6, 8 and 12; see :func:`learning_rate`), the official loss
+(:func:`~geomvs_models.losses.transmvsnet_loss`). Every step appends one JSON line to
+``{out}/log.jsonl``; checkpoints hold model (official key layout), optimiser, epoch, step and the
+torch / numpy / python RNG states (the rate is a function of the step) and are written
 atomically (a temporary file in the same folder, then ``os.replace``). The sample order of an
 epoch comes from a generator seeded by ``(seed, epoch)``, so a run resumed from ``last.ckpt``
 sees exactly the batches, and ends with exactly the weights, of an uninterrupted run.
@@ -39,8 +41,8 @@ from torch.utils.data import DataLoader, Sampler
 
 from geomvs.data import DTUTrainDataset
 
-__all__ = ["TrainConfig", "TrainResult", "train", "training_step", "validate", "save_checkpoint_atomic",
-           "loss_curve_image"]
+__all__ = ["TrainConfig", "TrainResult", "train", "training_step", "validate", "learning_rate",
+           "save_checkpoint_atomic", "loss_curve_image"]
 
 _log = logging.getLogger(__name__)
 _STAGES = ("stage1", "stage2", "stage3")
@@ -62,7 +64,11 @@ class TrainConfig:
         lights: the DTU lighting conditions sampled (each one a sample per reference view).
         lr: initial learning rate.
         milestones: epochs at which the learning rate is multiplied by ``lr_gamma``.
+        milestone_steps: also multiply it by ``lr_gamma`` at these global steps (for runs shorter than
+            the epoch milestones; none officially).
         lr_gamma: the factor at each milestone.
+        warmup_steps: the rate rises linearly over this many steps (official: 500; 0: no warm-up)...
+        warmup_factor: ...from this fraction of it (official: 1/3).
         weight_decay: Adam's weight decay.
         stage_weights: loss weight of each stage.
         focal_gamma: focal-loss parameter (0: the official cross entropy).
@@ -93,7 +99,10 @@ class TrainConfig:
     lights: tuple[int, ...] = tuple(range(7))
     lr: float = 1e-3
     milestones: tuple[int, ...] = (6, 8, 12)
+    milestone_steps: tuple[int, ...] = ()
     lr_gamma: float = 0.5
+    warmup_steps: int = 500
+    warmup_factor: float = 1.0 / 3.0
     weight_decay: float = 1e-4
     stage_weights: tuple[float, ...] = (1.0, 1.0, 1.0)
     focal_gamma: float = 0.0
@@ -127,6 +136,13 @@ class TrainConfig:
             raise ValueError(f"max_steps: expected a positive integer or None, got {self.max_steps}")
         if not self.lr > 0:
             raise ValueError(f"lr: expected > 0, got {self.lr}")
+        if self.warmup_steps < 0 or not 0 < self.warmup_factor <= 1:
+            raise ValueError(f"warmup_steps, warmup_factor: expected >= 0 and in (0, 1], got "
+                             f"{self.warmup_steps}, {self.warmup_factor}")
+        for name in ("milestones", "milestone_steps"):
+            values = tuple(getattr(self, name))
+            if list(values) != sorted(values) or any(value < 0 for value in values):
+                raise ValueError(f"{name}: expected increasing non-negative integers, got {values}")
         if len(self.stage_weights) != len(_STAGES):
             raise ValueError(f"stage_weights: expected {len(_STAGES)} values, got {self.stage_weights}")
 
@@ -250,6 +266,23 @@ def loss_curve_image(losses: Sequence[float], *, height: int = 240, width: int =
         py = np.round(np.linspace(y0, y1, samples)).astype(int)
         image[py, px] = (30, 60, 200)
     return image
+
+
+def learning_rate(config: TrainConfig, step: int, steps_per_epoch: int) -> float:
+    """The learning rate of the step after ``step`` completed ones (the official ``WarmupMultiStepLR``).
+
+    ``lr * w * lr_gamma ** n``: ``w`` rises linearly from ``warmup_factor`` at step 0 to 1 at
+    ``warmup_steps``; ``n`` counts the milestones reached, ``milestones`` in epochs (epoch ``e``
+    begins at step ``e * steps_per_epoch``) and ``milestone_steps`` in steps. A pure function of the
+    step, so a resumed run (even one given new milestones) follows it exactly.
+    """
+    warmup = 1.0
+    if step < config.warmup_steps:
+        alpha = step / config.warmup_steps
+        warmup = config.warmup_factor * (1.0 - alpha) + alpha
+    reached = sum(epoch * steps_per_epoch <= step for epoch in config.milestones)
+    reached += sum(milestone <= step for milestone in config.milestone_steps)
+    return config.lr * warmup * config.lr_gamma ** reached
 
 
 def _rng_state() -> dict:
@@ -398,7 +431,7 @@ def train(config: TrainConfig, *, resume: bool = False) -> TrainResult:
 
     Args:
         config: the options.
-        resume: restore model, optimiser, scheduler, gradient scaler, RNG states and step from
+        resume: restore model, optimiser, gradient scaler, RNG states and step from
             ``{out}/last.ckpt`` and continue exactly where it stopped (log lines of later steps are dropped).
 
     Returns:
@@ -472,8 +505,6 @@ def _train(config: TrainConfig, resume: bool, device: torch.device) -> TrainResu
     model = TransMVSNet(config.model_config()).to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, betas=(0.9, 0.999),
                                  weight_decay=config.weight_decay)
-    scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, milestones=list(config.milestones),
-                                                     gamma=config.lr_gamma)
     scaler = torch.amp.GradScaler(device.type) if config.precision == "fp16" else None
     step = 0
     if resume:
@@ -482,7 +513,6 @@ def _train(config: TrainConfig, resume: bool, device: torch.device) -> TrainResu
         state = torch.load(last_path, map_location=device, weights_only=True)
         model.load_state_dict(state["model"], strict=True)
         optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
         if scaler is not None and "scaler" in state:
             scaler.load_state_dict(state["scaler"])
         _set_rng_state(state["rng"])
@@ -506,8 +536,7 @@ def _train(config: TrainConfig, resume: bool, device: torch.device) -> TrainResu
         if not lead:
             return
         payload = {
-            "model": model.state_dict(), "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-            "epoch": epoch, "step": step, "rng": _rng_state(), "model_config": asdict(model.config),
+            "model": model.state_dict(), "optimizer": optimizer.state_dict(), "epoch": epoch, "step": step, "rng": _rng_state(), "model_config": asdict(model.config),
         }
         if scaler is not None:
             payload["scaler"] = scaler.state_dict()
@@ -536,17 +565,19 @@ def _train(config: TrainConfig, resume: bool, device: torch.device) -> TrainResu
                                 num_workers=config.num_workers, sampler=sampler)
             for batch in loader:
                 batch = _to_device(batch, device)
+                rate = learning_rate(config, step, steps_per_epoch)
+                for group in optimizer.param_groups:
+                    group["lr"] = rate
                 value = training_step(network, optimizer, batch, stage_weights=config.stage_weights,
                                       gamma=config.focal_gamma, autocast_dtype=autocast_dtype, scaler=scaler)
                 step += 1
                 if lead:
                     log.write(json.dumps({"step": step, "epoch": epoch, "loss": value,
-                                          "lr": optimizer.param_groups[0]["lr"]}) + "\n")
+                                          "lr": rate}) + "\n")
                     log.flush()
                 bar.update(1)
                 bar.set_postfix(epoch=epoch, loss=f"{value:.4f}")
                 if step % steps_per_epoch == 0:
-                    scheduler.step()  # the milestones count epochs
                     save(out / f"checkpoint_{epoch:06d}.ckpt", epoch)
                     save(last_path, epoch)
                     if val_dataset is not None:

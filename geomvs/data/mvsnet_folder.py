@@ -34,7 +34,7 @@ from geomvs.data.common import (
     resize_image,
     stage1_from_full,
 )
-from geomvs.io import MVSCamera, read_cam_txt, read_pair_txt
+from geomvs.io import MVSCamera, ViewPair, read_cam_txt, read_pair_txt
 
 __all__ = ["MVSNetFolderDataset"]
 
@@ -73,6 +73,12 @@ class MVSNetFolderDataset(Dataset):
         max_h: largest working height, or None (sides only floored to multiples of 32).
         max_w: largest working width, or None.
         pad_views: repeat the best source view up to ``nviews`` views.
+
+    Attributes:
+        metas: one ``(scan, ref_view, src_views)`` per sample, the sources it uses.
+        pairs: each scan's whole ``pair.txt`` as :class:`~geomvs.io.ViewPair` entries (all its sources,
+            not only the ``nviews - 1`` a sample uses; :func:`geomvs.pipeline.predict_dataset` writes
+            them for the fusion, which the official code runs on the data set's ``pair.txt``).
 
     Raises:
         FileNotFoundError: naming a missing pair, camera or image file.
@@ -125,12 +131,14 @@ class MVSNetFolderDataset(Dataset):
         check_sampling_options(nviews, ndepths, interval_scale)
         self.nviews, self.ndepths, self.interval_scale = nviews, ndepths, float(interval_scale)
         self.metas: list[_Meta] = []
+        self.pairs: dict[str, list[ViewPair]] = {}  # each scan's whole view selection, as read
         self._cameras: dict[tuple[str, int], MVSCamera] = {}
         self._images: dict[tuple[str, int], Path] = {}
         self._ranges: dict[tuple[str, int], tuple[float, float, np.ndarray]] = {}
         for scan, folder in scenes:
             pair_path = _require_file(folder / "pair.txt", "the view-selection file pair.txt")
-            for entry in read_pair_txt(pair_path):
+            self.pairs[scan] = list(read_pair_txt(pair_path))
+            for entry in self.pairs[scan]:
                 sources = list(entry.src_views)
                 if not sources:
                     _log.warning("%s: reference view %d has no source view; skipped", pair_path, entry.ref_view)

@@ -26,9 +26,11 @@ def test_plane_sweep_predict_fuse_evaluate(synthetic_dtu, tmp_path):
     assert depth.shape == (128, 160) and np.isfinite(depth).all()
     camera = read_cam_txt(scan / "cams" / "00000000_cam.txt")
     assert camera.depth_num == 192  # the data set's hypotheses, as the official output cams
-    assert [p.ref_view for p in read_pair_txt(scan / "pair.txt")] == list(range(5))
+    # the data set's whole selection (4 sources), not the 2 a 3-view sample used: fusion checks them all
+    assert read_pair_txt(scan / "pair.txt") == read_pair_txt(synthetic_dtu.testing_root / "scan1" / "pair.txt")
+    assert [len(p.src_views) for p in read_pair_txt(scan / "pair.txt")] == [4] * 5
     assert sorted(p.name for p in (scan / "preview").iterdir())[0] == "00000000.png"
-    assert main(["fuse", "--out", str(out), "--min-views", "1", "--quiet"]) == 0
+    assert main(["fuse", "--out", str(out), "--min-views", "3", "--quiet"]) == 0  # > the 2 sources used
     gt = synthetic_dtu.root / "Points" / "stl" / "stl001_total.ply"
     scores = evaluate_point_cloud(out / "scan1.ply", gt, downsample=None)
     # The scene spans ~460-1170 mm; a working reconstruction lies within a few mm of the surface.

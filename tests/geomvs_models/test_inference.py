@@ -49,3 +49,29 @@ def test_missing_weights_are_named(tmp_path):
 
     with pytest.raises(FileNotFoundError, match="nope.ckpt"):
         load_transmvsnet(tmp_path / "nope.ckpt")
+
+
+def test_depth_chunk_bounds_memory_not_the_depth(tmp_path):
+    import torch
+    from torch.utils.data import default_collate
+
+    from geomvs.data import DTUTestDataset
+    from geomvs_models.inference import load_transmvsnet, transmvsnet_estimator
+
+    assert load_transmvsnet(CHECKPOINT, depth_chunk=3).config.depth_chunk == 3
+    syn = write_synthetic_dtu(tmp_path / "dtu", scans=(1,), num_views=3, train_size=(64, 80), raw_size=(128, 160),
+                              num_src=2, num_points=2000)
+    batch = default_collate([DTUTestDataset(syn.testing_root, ["scan1"], nviews=3, max_h=64, max_w=96)[0]])
+    whole = transmvsnet_estimator(CHECKPOINT)(batch)
+    chunked = transmvsnet_estimator(CHECKPOINT, depth_chunk=3)(batch)  # 48, 32, 8 hypotheses in chunks of 3
+    torch.testing.assert_close(chunked[1], whole[1], rtol=0, atol=1e-5)
+    # the same winner everywhere but at float near-ties
+    assert ((chunked[0] - whole[0]).abs() < 1e-3).float().mean() > 0.999
+
+
+def test_predict_refuses_a_bad_depth_chunk(tmp_path):
+    import pytest
+
+    with pytest.raises(SystemExit, match="--depth-chunk"):
+        main(["predict", "--data", str(tmp_path), "--scans", "x", "--out", str(tmp_path / "o"),
+              "--estimator", "transmvsnet", "--depth-chunk", "0", "--quiet"])

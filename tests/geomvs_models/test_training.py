@@ -15,6 +15,7 @@ from geomvs.data import DTUTrainDataset, write_synthetic_dtu
 from geomvs_models import TransMVSNet
 from geomvs_models.training import (
     TrainConfig,
+    learning_rate,
     loss_curve_image,
     save_checkpoint_atomic,
     train,
@@ -59,9 +60,12 @@ def test_train_log_checkpoints_and_curve(synthetic, tmp_path):
     assert result.steps == 3
     entries = _log(result.log)
     assert [entry["step"] for entry in entries] == [1, 2, 3]
-    assert all(math.isfinite(entry["loss"]) and entry["lr"] == 1e-3 for entry in entries)
+    assert all(math.isfinite(entry["loss"]) for entry in entries)
+    # the official warm-up: from a third of the rate, linearly over 500 steps
+    np.testing.assert_allclose([entry["lr"] for entry in entries], [1e-3 * (1 / 3 + 2 / 3 * k / 500) for k in range(3)],
+                               rtol=1e-12)
     state = torch.load(result.checkpoint, weights_only=True)  # plain types: loadable without pickled code
-    assert set(state) == {"model", "optimizer", "scheduler", "epoch", "step", "rng", "model_config"}
+    assert set(state) == {"model", "optimizer", "epoch", "step", "rng", "model_config"}
     assert state["step"] == 3 and set(state["rng"]) == {"torch", "numpy", "python"}
     TransMVSNet().load_state_dict(state["model"], strict=True)
     assert result.curve.is_file() and result.curve.stat().st_size > 0
@@ -70,13 +74,48 @@ def test_train_log_checkpoints_and_curve(synthetic, tmp_path):
 
 def test_epoch_checkpoint_and_schedule(synthetic, tmp_path):
     # 5 samples (5 views x 1 light) in batches of 2: two steps per epoch; lr halves after epoch 1
-    result = train(_config(synthetic, tmp_path, epochs=2, batch_size=2, lights=(0,), milestones=(1,)))
+    result = train(_config(synthetic, tmp_path, epochs=2, batch_size=2, lights=(0,), milestones=(1,), warmup_steps=0))
     assert result.steps == 4
     assert (tmp_path / "checkpoint_000000.ckpt").is_file() and (tmp_path / "checkpoint_000001.ckpt").is_file()
     assert [entry["lr"] for entry in _log(result.log)] == [1e-3, 1e-3, 5e-4, 5e-4]
     assert [entry["epoch"] for entry in _log(result.log)] == [0, 0, 1, 1]
     state = torch.load(tmp_path / "checkpoint_000000.ckpt", weights_only=True)
     assert state["epoch"] == 0 and state["step"] == 2
+
+
+def test_learning_rate_is_the_official_warmup_multistep_schedule(synthetic, tmp_path):
+    # Reference: PyTorch's own LinearLR warm-up chained with MultiStepLR, both stepped every iteration.
+    config = _config(synthetic, tmp_path, lr=1e-3, milestones=(2, 4), milestone_steps=(1000,), lr_gamma=0.5)
+    steps_per_epoch = 300
+    optimizer = torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=config.lr)
+    warmup = torch.optim.lr_scheduler.LinearLR(optimizer, start_factor=1 / 3, end_factor=1.0, total_iters=500)
+    decay = torch.optim.lr_scheduler.MultiStepLR(optimizer, milestones=[600, 1000, 1200], gamma=0.5)
+    scheduler = torch.optim.lr_scheduler.ChainedScheduler([warmup, decay])
+    expected = []
+    for _ in range(1500):
+        expected.append(optimizer.param_groups[0]["lr"])
+        optimizer.step()
+        scheduler.step()
+    actual = [learning_rate(config, step, steps_per_epoch) for step in range(1500)]
+    np.testing.assert_allclose(actual, expected, rtol=1e-12)
+    assert actual[0] == pytest.approx(1e-3 / 3) and actual[500] == 1e-3 and actual[1499] == 1e-3 / 8
+    with pytest.raises(ValueError, match="milestone_steps"):
+        _config(synthetic, tmp_path, milestone_steps=(5, 3))
+    with pytest.raises(ValueError, match="warmup"):
+        _config(synthetic, tmp_path, warmup_factor=0.0)
+
+
+def test_resume_with_new_step_milestones_follows_the_new_schedule(synthetic, tmp_path):
+    # A run continued with a lower rate from step 2 equals one planned that way from the start.
+    planned = train(_config(synthetic, tmp_path / "planned", max_steps=3, warmup_steps=0, milestone_steps=(2,)))
+    train(_config(synthetic, tmp_path / "extended", max_steps=2, warmup_steps=0))
+    extended = train(_config(synthetic, tmp_path / "extended", max_steps=3, warmup_steps=0, milestone_steps=(2,)),
+                     resume=True)
+    assert [entry["lr"] for entry in _log(extended.log)] == [1e-3, 1e-3, 5e-4]
+    a = torch.load(planned.checkpoint, weights_only=True)["model"]
+    b = torch.load(extended.checkpoint, weights_only=True)["model"]
+    for key, value in a.items():
+        torch.testing.assert_close(b[key], value, rtol=0, atol=1e-6, msg=key)
 
 
 def test_resume_equals_uninterrupted(synthetic, tmp_path):
