@@ -8,6 +8,7 @@ correlation, aggregation).
 
     python benchmarks/bench_transmvsnet.py                 # CPU, 2 threads, V=5, 256x320 and 512x640
     python benchmarks/bench_transmvsnet.py --device cuda --dtype bf16 fp16 fp32   # on a GPU
+    python benchmarks/bench_transmvsnet.py --depth-chunk 0 4 --sizes 512x640  # predict's --depth-chunk
 """
 
 from __future__ import annotations
@@ -70,13 +71,13 @@ def _timed_hooks(model, sync):
 
 def run_one(args) -> dict:
     """One configuration, in this process."""
-    from geomvs_models import TransMVSNet
+    from geomvs_models import TransMVSNet, TransMVSNetConfig
 
     torch.manual_seed(0)
     torch.set_num_threads(args.threads)
     device = args.device
     sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
-    model = TransMVSNet().eval().to(device)
+    model = TransMVSNet(TransMVSNetConfig(depth_chunk=args.chunk or None)).eval().to(device)
     images, cameras = _inputs(args.views, args.height, args.width, device)
     depth_min = torch.tensor([460.0], device=device)
     depth_max = torch.tensor([1170.0], device=device)
@@ -110,6 +111,7 @@ def run_one(args) -> dict:
         "width": args.width,
         "device": device,
         "dtype": args.dtype,
+        "depth_chunk": args.chunk or None,
         "threads": args.threads,
         "median_s": statistics.median(times),
         "min_s": min(times),
@@ -131,12 +133,15 @@ def main() -> None:
     parser.add_argument("--sizes", nargs="+", default=["256x320", "512x640"])
     parser.add_argument("--warmup", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--depth-chunk", type=int, nargs="+", default=[0],
+                        help="TransMVSNetConfig.depth_chunk values to compare (0: all hypotheses at once)")
     parser.add_argument("--quick", action="store_true", help="one small size, one repeat (smoke test)")
-    parser.add_argument("--child", nargs=3, metavar=("H", "W", "DTYPE"), help=argparse.SUPPRESS)
+    parser.add_argument("--child", nargs=4, metavar=("H", "W", "DTYPE", "CHUNK"), help=argparse.SUPPRESS)
     args = parser.parse_args()
 
     if args.child:
         args.height, args.width, args.dtype = int(args.child[0]), int(args.child[1]), args.child[2]
+        args.chunk = int(args.child[3])
         print(json.dumps(run_one(args)))
         return
     if args.quick:
@@ -145,14 +150,15 @@ def main() -> None:
     records = []
     for size in args.sizes:
         height, width = map(int, size.split("x"))
-        for dtype in args.dtype:
-            command = [sys.executable, __file__, "--child", str(height), str(width), dtype,
+        for dtype, chunk in [(dtype, chunk) for dtype in args.dtype for chunk in args.depth_chunk]:
+            command = [sys.executable, __file__, "--child", str(height), str(width), dtype, str(chunk),
                        "--device", args.device, "--threads", str(args.threads), "--views", str(args.views),
                        "--warmup", str(args.warmup), "--repeats", str(args.repeats)]
             result = subprocess.run(command, check=True, capture_output=True, text=True)
             record = json.loads(result.stdout.strip().splitlines()[-1])
             records.append(record)
-            print(f"\nV={record['views']} {size} {args.device} {dtype}: median {record['median_s']:.2f} s "
+            chunked = f" depth_chunk {chunk}" if chunk else ""
+            print(f"\nV={record['views']} {size} {args.device} {dtype}{chunked}: median {record['median_s']:.2f} s "
                   f"(min {record['min_s']:.2f}, max {record['max_s']:.2f}, n={record['repeats']}), "
                   f"RSS added {record['cpu_rss_added_mb']:.0f} MB"
                   + (f", CUDA peak {record['cuda_peak_mb']:.0f} MB" if record["cuda_peak_mb"] else ""))
@@ -161,7 +167,9 @@ def main() -> None:
     RESULTS.mkdir(exist_ok=True)
     meta = {"machine": platform.platform(), "processor": platform.processor(), "cpu_count": os.cpu_count(),
             "torch": torch.__version__, "threads": args.threads}
-    name = "transmvsnet_forward" + ("" if args.device == "cpu" else f"_{args.device.split(':')[0]}") + ".json"
+    name = "transmvsnet_forward" + ("" if args.device == "cpu" else f"_{args.device.split(':')[0]}")
+    name += "" if args.depth_chunk == [0] else "_depth_chunk"
+    name += ".json"
     (RESULTS / name).write_text(json.dumps({"meta": meta, "records": records}, indent=2))
 
 

@@ -23,12 +23,12 @@ scores the finest stage's depth on a held-out scan list after every epoch into `
 from __future__ import annotations
 
 import contextlib
+import io
 import json
 import logging
 import math
 import os
 import random
-import tempfile
 import types
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -40,6 +40,7 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, Sampler
 
 from geomvs.data import DTUTrainDataset
+from geomvs.io._atomic import atomic_write_bytes
 
 __all__ = ["TrainConfig", "TrainResult", "train", "training_step", "validate", "learning_rate",
            "save_checkpoint_atomic", "loss_curve_image"]
@@ -190,19 +191,15 @@ class _EpochSampler(Sampler[int]):
 
 
 def save_checkpoint_atomic(path: str | os.PathLike, payload: dict) -> Path:
-    """``torch.save`` to a temporary file next to ``path``, then rename it over ``path`` (never half-written)."""
+    """``torch.save`` to a temporary file next to ``path``, then rename it over ``path`` (never half-written).
+
+    The file gets the permissions of a plain ``open`` under the process umask.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(handle, "wb") as file:
-            torch.save(payload, file)
-            file.flush()
-            os.fsync(file.fileno())
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
+    buffer = io.BytesIO()
+    torch.save(payload, buffer)
+    atomic_write_bytes(path, buffer.getvalue())
     return path
 
 
@@ -536,7 +533,8 @@ def _train(config: TrainConfig, resume: bool, device: torch.device) -> TrainResu
         if not lead:
             return
         payload = {
-            "model": model.state_dict(), "optimizer": optimizer.state_dict(), "epoch": epoch, "step": step, "rng": _rng_state(), "model_config": asdict(model.config),
+            "model": model.state_dict(), "optimizer": optimizer.state_dict(), "epoch": epoch, "step": step,
+            "rng": _rng_state(), "model_config": asdict(model.config),
         }
         if scaler is not None:
             payload["scaler"] = scaler.state_dict()

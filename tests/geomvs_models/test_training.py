@@ -70,6 +70,9 @@ def test_train_log_checkpoints_and_curve(synthetic, tmp_path):
     TransMVSNet().load_state_dict(state["model"], strict=True)
     assert result.curve.is_file() and result.curve.stat().st_size > 0
     assert not [name for name in os.listdir(tmp_path) if name.endswith(".tmp")]
+    umask = os.umask(0)
+    os.umask(umask)
+    assert result.checkpoint.stat().st_mode & 0o777 == 0o666 & ~umask  # as open() would make it
 
 
 def test_epoch_checkpoint_and_schedule(synthetic, tmp_path):
