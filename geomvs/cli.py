@@ -229,7 +229,7 @@ def build_parser(
     predict.add_argument("--num-depths", type=int, default=128, help="plane-sweep hypotheses")
     predict.add_argument("--device", help="cpu, cuda, cuda:1, ... (default: cuda when available)")
     predict.add_argument("--depth-chunk", type=int, help="learned estimators: hypotheses warped at a time per cost "
-                         "volume; bounds memory at high resolution, same depth (default: all at once)")
+                         "volume; bounds the cost volume's memory, same depth (default: all at once)")
     predict.add_argument("--quiet", action="store_true", help="no progress bars")
     predict.set_defaults(run=lambda args: _predict(args, estimators))
 
