@@ -87,7 +87,8 @@ def predict_dataset(
     """
     out = Path(out_dir)
     pairs: dict[str, list[ViewPair]] = {}
-    selection: dict[str, list[ViewPair]] = getattr(dataset, "pairs", None) or {}
+    selection = {(scan, entry.ref_view): entry
+                 for scan, entries in (getattr(dataset, "pairs", None) or {}).items() for entry in entries}
     loader = torch.utils.data.DataLoader(dataset, batch_size=1, shuffle=False)
     for batch in tqdm(loader, desc="predict", unit="view", disable=not progress):
         with torch.inference_mode():
@@ -111,7 +112,7 @@ def predict_dataset(
         span = {"vmin": float(values[0]), "vmax": float(values[-1])}
         preview = [image, colorize(depth_map, **span), colorize(conf_map, vmin=0.0, vmax=1.0)]
         save_png(folder / "preview" / f"{ref:08d}.png", np.concatenate(preview, axis=1))
-        entry = next((e for e in selection.get(scan, ()) if e.ref_view == ref), None)
+        entry = selection.get((scan, ref))
         if entry is None:
             sources = [int(v) for v in batch["view_ids"][0, 1:]]
             entry = ViewPair(ref, sources, [1.0] * len(sources))

@@ -42,8 +42,8 @@ def load_transmvsnet(checkpoint: str | Path | None = None, *, device: str | torc
 
     The model options saved with the checkpoint by ``geomvs train`` are used; files without them (the
     official ones) get the official configuration. ``depth_chunk`` (hypotheses warped at a time while
-    building each cost volume; None: all) bounds the memory of high-resolution inference without
-    changing the result.
+    building each cost volume; None: all) bounds the cost volumes' memory without changing the
+    result (the peak of a forward is the finest stage's cost regularisation, which it leaves as is).
     """
     if checkpoint is None:
         checkpoint = shipped_checkpoint()
