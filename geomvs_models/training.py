@@ -475,7 +475,8 @@ def _train(config: TrainConfig, resume: bool, device: torch.device) -> TrainResu
     from geomvs.visualize import save_png
     from geomvs_models.transmvsnet import TransMVSNet
 
-    rank, world = (dist.get_rank(), dist.get_world_size()) if dist.is_initialized() else (0, 1)
+    world = _world()
+    rank = dist.get_rank() if world > 1 else 0
     lead = rank == 0
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
