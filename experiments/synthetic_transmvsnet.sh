@@ -2,18 +2,22 @@
 # Train TransMVSNet on procedural scenes and compare it with the plane-sweep baseline on held-out scenes.
 #
 # Every step is a `geomvs` command; the run is deterministic (same seed, same machine, same loss curve).
-# On the 2-core CPU of the README this takes about two and a half hours, most of it training.
+# On the 2-core CPU of the README this takes about four hours, most of it training.
 #
 #   bash experiments/synthetic_transmvsnet.sh [WORK_DIR]     (default: out/synthetic_transmvsnet)
 #
 # Stages (each skipped when its output exists, so an interrupted run can be started again; a larger
-# STEPS=N continues the training exactly from its last checkpoint and predicts again):
+# STEPS=N or TUNE_STEPS=N continues that training exactly from its last checkpoint and predicts again):
 #   1. data:     32 training scans (DTU training layout, 128x160) and 4 held-out scans 101-104 never seen in
-#                training (DTU testing layout, 128x160, ground-truth depth, point clouds, observation masks)
+#                training (DTU testing layout, 128x160, ground-truth depth, point clouds, observation masks);
+#                then 40 more training scans 33-72 where half the surfaces are checkers (checker_share 0.5
+#                instead of 0.1), many finer than the 1/4-resolution first stage resolves
 #   2. train:    3600 steps of batch 2 (7200 samples, two thirds of one epoch), 3 views, 128x160 crops,
 #                Adam lr 5e-4 (the official 1e-3 is for 8 GPUs; lower for batch 2) without warm-up, halved
 #                at steps 2800 and 3300 (the official epoch milestones lie beyond so short a run), the
 #                official loss
+#      tune:     1800 steps on the 40 checkered scans from those weights (--init: fresh Adam and schedule),
+#                lr 2.5e-4 after a 100-step warm-up, halved at steps 1300 and 1600 (TUNE_STEPS=0: skip)
 #   3. predict:  TransMVSNet and the plane sweep on the same held-out scans, views and pairs (5 views)
 #   4. fuse:     the same geometric fusion for both (confidence > 0.3, 5 of the 10 sources of the data
 #                set's pair.txt agreeing: the official rule)
@@ -21,6 +25,7 @@
 set -euo pipefail
 work=${1:-out/synthetic_transmvsnet}
 steps=${STEPS:-3600}
+tune_steps=${TUNE_STEPS:-1800}
 mkdir -p "$work"
 
 if [ ! -f "$work/train_data/lists/train.txt" ]; then
@@ -28,6 +33,11 @@ if [ ! -f "$work/train_data/lists/train.txt" ]; then
 fi
 if [ ! -f "$work/test_data/lists/test.txt" ]; then
   geomvs synthetic --out "$work/test_data" --scans 101-104 --train-size 64 80 --raw-size 128 160 --seed 0
+fi
+if [ "$tune_steps" -gt 0 ] && [ ! -f "$work/tune_data/lists/train.txt" ]; then
+  # Training never reads the clouds: few points keep this quick.
+  geomvs synthetic --out "$work/tune_data" --scans 33-72 --train-size 128 160 --num-points 20000 --seed 0 \
+    --checker-share 0.5
 fi
 
 if [ ! -f "$work/train/done-$steps" ]; then
@@ -38,15 +48,30 @@ if [ ! -f "$work/train/done-$steps" ]; then
     --warmup-steps 0 --milestone-steps 2800 3300 --save-every-steps 100 --seed 1 --device cpu "${resume[@]}"
   touch "$work/train/done-$steps"
 fi
+weights="$work/train/last.ckpt"
+
+tune="$work/tune-from-$steps"  # fine-tuning starts again when the first training ran longer
+if [ "$tune_steps" -gt 0 ]; then
+  if [ ! -f "$tune/done-$tune_steps" ]; then
+    resume=()
+    [ -f "$tune/last.ckpt" ] && resume=(--resume)
+    geomvs train --data "$work/tune_data/dtu_training" --list "$work/tune_data/lists/train.txt" \
+      --out "$tune" --init "$weights" --nviews 3 --crop 128 160 --batch-size 2 --lr 2.5e-4 \
+      --max-steps "$tune_steps" --warmup-steps 100 --milestone-steps 1300 1600 --save-every-steps 100 --seed 2 \
+      --device cpu "${resume[@]}"
+    touch "$tune/done-$tune_steps"
+  fi
+  weights="$tune/last.ckpt"
+fi
 
 for method in transmvsnet plane-sweep; do
   out="$work/predict/$method"
   marker="$out/done"
-  [ "$method" = transmvsnet ] && marker="$out/done-$steps"  # new weights, new predictions
+  [ "$method" = transmvsnet ] && marker="$out/done-$steps-$tune_steps"  # new weights, new predictions
   if [ ! -f "$marker" ]; then
     rm -rf "$out"
     checkpoint=()
-    [ "$method" = transmvsnet ] && checkpoint=(--checkpoint "$work/train/last.ckpt")
+    [ "$method" = transmvsnet ] && checkpoint=(--checkpoint "$weights")
     geomvs predict --layout dtu-test --data "$work/test_data/dtu_testing" --list "$work/test_data/lists/test.txt" \
       --out "$out" --estimator "$method" "${checkpoint[@]}" --nviews 5
     geomvs fuse --out "$out" --method geometric

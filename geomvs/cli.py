@@ -96,6 +96,7 @@ def _synthetic(args: argparse.Namespace) -> int:
         args.out, scans=_scan_numbers(args.scans), num_views=args.views, seed=args.seed,
         train_size=tuple(args.train_size), raw_size=tuple(args.raw_size) if args.raw_size else None,
         num_lights=args.lights, test_light=args.test_light, num_points=args.num_points,
+        checker_share=args.checker_share,
     )
     print(f"wrote {len(written.scans)} synthetic scan(s) under {written.root}: training layout "
           f"{written.training_root} ({written.train_size[0]}x{written.train_size[1]}), testing layout "
@@ -261,6 +262,9 @@ def build_parser(
     synthetic.add_argument("--num-points", type=int, default=1_000_000,
                            help="surface samples per scan for the ground-truth cloud (default: 1000000)")
     synthetic.add_argument("--seed", type=int, default=0, help="seed of the cameras and scenes (default: 0)")
+    synthetic.add_argument("--checker-share", type=float, default=0.1,
+                           help="probability that a surface gets checkers, many finer than a 1/4-resolution "
+                                "feature map resolves: harder training scenes (default: 0.1)")
     synthetic.set_defaults(run=_synthetic)
     if extra_commands is not None:
         extra_commands(commands)

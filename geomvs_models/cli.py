@@ -57,7 +57,7 @@ def _train(args: argparse.Namespace) -> int:
         "seed": args.seed, "save_every_steps": args.save_every_steps, "max_steps": args.max_steps,
         "num_workers": args.num_workers, "device": args.device, "precision": args.precision,
         "lights": tuple(args.lights) if args.lights else None, "val_scans": args.val_list,
-        "val_max_samples": args.val_max_samples, "backend": args.backend,
+        "val_max_samples": args.val_max_samples, "backend": args.backend, "init": args.init,
     }
     options.update({key: value for key, value in overrides.items() if value is not None})
     for key in ("crop_size", "milestones", "milestone_steps", "stage_weights", "lights"):
@@ -108,6 +108,8 @@ def _add_train(commands) -> None:
     train.add_argument("--val-list", help="scan list scored after every epoch (depth metrics into val.jsonl)")
     train.add_argument("--val-max-samples", type=int, help="score at most this many validation samples")
     train.add_argument("--backend", help="torch.distributed backend under torchrun (default: nccl on GPU, gloo on CPU)")
+    train.add_argument("--init", help="start from this checkpoint's weights, with a fresh optimiser and "
+                       "schedule (fine-tuning; the official --loadckpt); a --resume run ignores it")
     train.add_argument("--resume", action="store_true", help="continue from {out}/last.ckpt")
     train.add_argument("--quiet", action="store_true", help="no progress bar")
     train.set_defaults(run=_train)

@@ -88,6 +88,9 @@ class TrainConfig:
         val_light: the lighting condition of the validation samples.
         val_max_samples: score at most this many validation samples (None: all), the first ones in order.
         backend: ``torch.distributed`` backend under ``torchrun`` (None: NCCL on GPU, gloo on CPU).
+        init: start from the model weights of this checkpoint (the official ``--loadckpt``; an official
+            file or one of ``geomvs train``), with a fresh optimiser, schedule and step count: fine-tuning.
+            A resumed run takes everything from ``last.ckpt`` instead, so ``init`` does not apply to it.
     """
 
     data: str | os.PathLike
@@ -120,6 +123,7 @@ class TrainConfig:
     val_light: int = 3
     val_max_samples: int | None = None
     backend: str | None = None
+    init: str | os.PathLike | None = None
 
     def __post_init__(self) -> None:
         if self.precision not in _PRECISIONS:
@@ -455,6 +459,23 @@ def train(config: TrainConfig, *, resume: bool = False) -> TrainResult:
             dist.destroy_process_group()
 
 
+def _load_initial_weights(model: torch.nn.Module, config: TrainConfig) -> None:
+    """``config.init``'s weights into ``model``, whose configuration must be the checkpoint's."""
+    from geomvs_models.checkpoint import read_checkpoint
+
+    state_dict, options = read_checkpoint(config.init)
+    if options is not None:
+        saved = {key: tuple(value) if isinstance(value, list) else value for key, value in options.items()}
+        ours = asdict(model.config)
+        # depth_chunk changes memory, not the network
+        differing = sorted(key for key in saved if key in ours and key != "depth_chunk" and saved[key] != ours[key])
+        if differing:
+            raise ValueError(f"init: {config.init} was trained with model options "
+                             f"{ {key: saved[key] for key in differing} }, this run has "
+                             f"{ {key: ours[key] for key in differing} } (give the same --config model options)")
+    model.load_state_dict(state_dict, strict=True)
+
+
 def _device(config: TrainConfig, world: int) -> torch.device:
     if config.device is not None:
         device = torch.device(config.device)
@@ -520,9 +541,13 @@ def _train(config: TrainConfig, resume: bool, device: torch.device) -> TrainResu
             if val_path.exists():
                 _truncate_log(val_path, step)
         _log.info("resumed %s at step %d", last_path, step)
-    elif lead:
-        for path in (log_path, val_path):
-            path.unlink(missing_ok=True)  # a fresh run starts fresh logs
+    else:
+        if config.init is not None:
+            _load_initial_weights(model, config)
+            _log.info("initial weights: %s", config.init)
+        if lead:
+            for path in (log_path, val_path):
+                path.unlink(missing_ok=True)  # a fresh run starts fresh logs
     # Every process starts from rank 0's weights (equal anyway: same seed, same initialisation).
     network = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
 

@@ -225,6 +225,7 @@ def write_synthetic_dtu(
     num_src: int = 10,
     num_points: int = 1_000_000,
     obs_mask_resolution: float = 10.0,
+    checker_share: float = 0.1,
 ) -> SyntheticDTU:
     """Render procedural scenes and write them in the DTU training and testing layouts.
 
@@ -256,12 +257,15 @@ def write_synthetic_dtu(
         num_points: surface samples drawn per scan (uniform over the area, with the large planes cut
             to the part the cameras see); those seen by a view form the ground truth.
         obs_mask_resolution: voxel size (mm) of the observation mask.
+        checker_share: probability that a surface gets checkers (see
+            :func:`~geomvs.synthetic.random_texture`); the default draws the scenes of earlier releases.
 
     Returns:
         The :class:`SyntheticDTU` record.
 
     Raises:
-        ValueError: for sizes that do not fit the layout, an unknown light, or no scans.
+        ValueError: for sizes that do not fit the layout, an unknown light, no scans, or a
+            ``checker_share`` outside [0, 1].
     """
     train_h, train_w = (int(s) for s in train_size)
     if train_h < 4 or train_w < 4 or train_h % 4 or train_w % 4:
@@ -274,6 +278,8 @@ def write_synthetic_dtu(
     top, left = dtu_crop_offsets(raw_h, raw_w, (train_h, train_w))
     if not 0 <= int(test_light) < int(num_lights):
         raise ValueError(f"test_light: expected a light index in [0, {num_lights}), got {test_light}")
+    if not 0.0 <= float(checker_share) <= 1.0:
+        raise ValueError(f"checker_share: expected a probability in [0, 1], got {checker_share!r}")
     numbers = [int(s) for s in scans]
     if not numbers or len(set(numbers)) != len(numbers) or min(numbers) < 0:
         raise ValueError(f"scans: expected distinct non-negative scan numbers, got {list(scans)!r}")
@@ -290,7 +296,7 @@ def write_synthetic_dtu(
     scores = np.zeros((num_views, num_views))
 
     for number, name in zip(numbers, names):
-        scene = random_scene(_scene_seed(seed, number), num_lights=int(num_lights))
+        scene = random_scene(_scene_seed(seed, number), num_lights=int(num_lights), checker_share=checker_share)
         scenes.append(scene)
         raw = render(scene, k_raw, extrinsics, raw_h, raw_w, light=int(test_light), return_normals=False)
         depths = raw.depths.numpy()

@@ -39,6 +39,7 @@ def random_scene(
     floor: float = -90.0,
     backdrop: float = 260.0,
     texture_size: int = 256,
+    checker_share: float = 0.1,
 ) -> Scene:
     """A varied scene by seed: a floor, a backdrop and spheres, boxes and cards around the origin.
 
@@ -59,6 +60,7 @@ def random_scene(
         floor: height of the floor plane (mm).
         backdrop: y coordinate of the backdrop wall (mm).
         texture_size: side of each texture in texels (a power of two).
+        checker_share: probability that a surface gets checkers (:func:`~geomvs.synthetic.random_texture`).
 
     Returns:
         The scene.
@@ -71,7 +73,7 @@ def random_scene(
     rng = np.random.default_rng(seed)
 
     def texture_kwargs() -> dict:
-        tex = random_texture(int(rng.integers(2**31)), size=texture_size)
+        tex = random_texture(int(rng.integers(2**31)), size=texture_size, checker_share=checker_share)
         return {"texture": tex, "albedo": float(rng.uniform(0.75, 1.0)), "tile": float(rng.uniform(60.0, 200.0))}
 
     objects: list[Primitive] = [

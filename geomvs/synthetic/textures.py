@@ -326,23 +326,37 @@ def constant_texture(color: Sequence[float]) -> Texture:
     return Texture(rgb.reshape(1, 1, 3), name="constant")
 
 
-def random_texture(seed: int, *, size: int = 256) -> Texture:
+def random_texture(seed: int, *, size: int = 256, checker_share: float = 0.1) -> Texture:
     """A texture drawn by seed: a sample photograph (greyscale ones tinted), noise or checkers.
+
+    Photographs and noise keep their default proportions (55 : 35) in the share left by the checkers.
+    Checkers have 8, 16 or 32 squares per tile, so many of them are finer than a 1/4-resolution feature
+    map resolves: a larger ``checker_share`` makes harder training scenes.
 
     Args:
         seed: random seed; equal seeds give identical textures.
         size: side in texels, a power of two.
+        checker_share: probability of checkers, in [0, 1]; the default 0.1 draws exactly the textures
+            of earlier releases.
 
     Returns:
         The texture.
+
+    Raises:
+        ValueError: for a ``checker_share`` outside [0, 1].
     """
+    if not 0.0 <= float(checker_share) <= 1.0:
+        raise ValueError(f"checker_share: expected a probability in [0, 1], got {checker_share!r}")
+    # 0.55 and 0.9 exactly for the default share: the same seed draws the same texture as before.
+    image_below, noise_below = (0.55, 0.9) if checker_share == 0.1 else (
+        0.55 / 0.9 * (1.0 - checker_share), 1.0 - checker_share)
     rng = np.random.default_rng(seed)
     kind = rng.random()
-    if kind < 0.55:
+    if kind < image_below:
         name = SAMPLE_IMAGES[int(rng.integers(len(SAMPLE_IMAGES)))]
         tint = 0.45 + 0.55 * rng.random(3)
         return image_texture(name, size=size, tint=tint)
-    if kind < 0.9:
+    if kind < noise_below:
         return noise_texture(int(rng.integers(2**31)), size=size, persistence=float(rng.uniform(0.6, 0.85)))
     dark, light = 0.05 + 0.3 * rng.random(3), 0.6 + 0.4 * rng.random(3)
     return checker_texture(size=size, squares=int(2 ** rng.integers(3, 6)), colors=(dark, light))

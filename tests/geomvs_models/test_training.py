@@ -224,3 +224,32 @@ def test_cli_train_and_resume(synthetic, tmp_path, capsys):
     config.write_text(json.dumps({"bogus": 1}))
     with pytest.raises(SystemExit, match="unknown options"):
         main(argv)
+
+
+def test_init_fine_tunes_from_a_checkpoints_weights(synthetic, tmp_path):
+    from geomvs_models.cli import main
+
+    first = train(_config(synthetic, tmp_path / "first", max_steps=2, lr=1e-3))
+    weights = torch.load(first.checkpoint, weights_only=True)["model"]
+    # A rate this small barely moves the weights: what the run saved is what it started from (batch-norm
+    # statistics move with every batch, so only the parameters are compared).
+    weights = {name: weights[name] for name, _ in TransMVSNet().named_parameters()}
+    argv = ["train", "--data", str(synthetic.training_root), "--list", str(synthetic.train_list),
+            "--epochs", "1", "--batch-size", "1", "--nviews", "3", "--crop", *map(str, CROP), "--seed", "3",
+            "--lr", "1e-12", "--max-steps", "1", "--device", "cpu", "--quiet"]
+    assert main([*argv, "--out", str(tmp_path / "tuned"), "--init", str(first.checkpoint)]) == 0
+    assert main([*argv, "--out", str(tmp_path / "fresh")]) == 0
+    tuned = torch.load(tmp_path / "tuned" / "last.ckpt", weights_only=True)
+    fresh = torch.load(tmp_path / "fresh" / "last.ckpt", weights_only=True)
+    assert tuned["step"] == 1 and tuned["optimizer"]["state"][0]["step"] == 1  # fresh step count and Adam
+    for key, value in weights.items():
+        torch.testing.assert_close(tuned["model"][key], value, rtol=0, atol=1e-9, msg=key)
+    assert any(not torch.allclose(fresh["model"][key], value) for key, value in weights.items())
+    # A resumed run takes its weights from last.ckpt: init is not read.
+    resumed = train(_config(synthetic, tmp_path / "tuned", max_steps=2, init=tmp_path / "missing.ckpt"), resume=True)
+    assert resumed.steps == 2
+    with pytest.raises(ValueError, match="init: .*model options"):
+        train(_config(synthetic, tmp_path / "other", max_steps=1, init=first.checkpoint,
+                      model={"num_depths": [16, 8, 8]}))
+    with pytest.raises(FileNotFoundError, match="missing.ckpt"):
+        train(_config(synthetic, tmp_path / "other", max_steps=1, init=tmp_path / "missing.ckpt"))

@@ -150,3 +150,5 @@ def test_errors(tmp_path):
         write_synthetic_dtu(tmp_path, train_size=(16, 20), num_lights=2)
     with pytest.raises(ValueError, match="scans"):
         write_synthetic_dtu(tmp_path, train_size=(16, 20), scans=())
+    with pytest.raises(ValueError, match="checker_share"):
+        write_synthetic_dtu(tmp_path, train_size=(16, 20), checker_share=2.0)

@@ -46,3 +46,10 @@ def test_random_scene_errors():
         random_scene(0, num_objects=-1)
     with pytest.raises(ValueError, match="num_lights"):
         random_scene(0, num_lights=0)
+
+
+def test_random_scene_checker_share_changes_textures_only():
+    plain, checkered = random_scene(5, texture_size=32), random_scene(5, texture_size=32, checker_share=1.0)
+    assert _describe(plain) == _describe(checkered)  # same geometry, lights and tiles
+    assert all(o.texture.name.startswith("checker") for o in checkered.objects)
+    assert [o.tile for o in plain.objects] == [o.tile for o in checkered.objects]

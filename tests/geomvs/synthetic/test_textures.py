@@ -123,3 +123,29 @@ def test_random_texture_deterministic():
     np.testing.assert_array_equal(random_texture(11, size=32).image, random_texture(11, size=32).image)
     images = [random_texture(s, size=32).image for s in range(6)]
     assert any(np.abs(images[0] - other).max() > 0.05 for other in images[1:])
+
+
+def _kind(texture: Texture) -> str:
+    return "checker" if texture.name.startswith("checker") else "noise" if texture.name.startswith("noise") else "image"
+
+
+def test_random_texture_default_share_draws_the_released_textures():
+    # Names drawn by the release before checker_share existed: the data sets written then stay reproducible.
+    released = ["noise1097657232", "moon", "coffee", "chelsea", "checker16", "noise48647418", "grass",
+                "noise1469265226", "rocket", "noise2063827472", "checker16", "coins"]
+    assert [random_texture(seed, size=32).name for seed in range(12)] == released
+    assert [random_texture(seed, size=32, checker_share=0.1).name for seed in range(12)] == released
+
+
+def test_random_texture_checker_share():
+    seeds = range(400)
+    assert {_kind(random_texture(s, size=32, checker_share=1.0)) for s in seeds} == {"checker"}
+    assert "checker" not in {_kind(random_texture(s, size=32, checker_share=0.0)) for s in seeds}
+    kinds = [_kind(random_texture(s, size=32, checker_share=0.5)) for s in seeds]
+    # Binomial(400, p): mean 400 p, standard deviation <= 10; photographs and noise keep 55 : 35.
+    assert abs(kinds.count("checker") - 200) < 40
+    assert abs(kinds.count("image") - 200 * 0.55 / 0.9) < 40
+    assert abs(kinds.count("noise") - 200 * 0.35 / 0.9) < 40
+    for share in (-0.1, 1.5):
+        with pytest.raises(ValueError, match="checker_share"):
+            random_texture(0, size=32, checker_share=share)
