@@ -41,7 +41,8 @@ def read_checkpoint(
     Returns:
         ``(state_dict, model_config)``: the state_dict converted by :func:`convert_checkpoint`, and the
         :class:`~geomvs_models.transmvsnet.TransMVSNetConfig` fields saved by ``geomvs train`` (None when
-        the file has none, as the official checkpoints, which are the default configuration).
+        the file has none, as the official checkpoints, which are the default configuration), with
+        lists as tuples.
 
     Raises:
         FileNotFoundError: the file does not exist.
@@ -57,7 +58,9 @@ def read_checkpoint(
         payload = payload["model"]
     if not isinstance(payload, Mapping) or not all(isinstance(v, torch.Tensor) for v in payload.values()):
         raise ValueError(f"{path}: expected {{'model': state_dict}} or a state_dict of tensors")
-    return convert_checkpoint(payload), (dict(config) if config is not None else None)
+    if config is not None:  # lists (a hand-edited or JSON-born config) become the config's tuples
+        config = {key: tuple(value) if isinstance(value, list) else value for key, value in config.items()}
+    return convert_checkpoint(payload), config
 
 
 def load_checkpoint(path: str | Path, *, map_location: str | torch.device = "cpu") -> dict[str, torch.Tensor]:

@@ -49,7 +49,7 @@ def load_transmvsnet(checkpoint: str | Path | None = None, *, device: str | torc
         checkpoint = shipped_checkpoint()
         _log.info("TransMVSNet weights: %s (trained on synthetic scenes, not the published DTU model)", checkpoint)
     state_dict, options = read_checkpoint(checkpoint)
-    options = {k: tuple(v) if isinstance(v, list) else v for k, v in (options or {}).items()}
+    options = dict(options or {})
     if depth_chunk is not None:
         options["depth_chunk"] = int(depth_chunk)
     config = TransMVSNetConfig(**options)

@@ -465,13 +465,12 @@ def _load_initial_weights(model: torch.nn.Module, config: TrainConfig) -> None:
 
     state_dict, options = read_checkpoint(config.init)
     if options is not None:
-        saved = {key: tuple(value) if isinstance(value, list) else value for key, value in options.items()}
         ours = asdict(model.config)
         # depth_chunk changes memory, not the network
-        differing = sorted(key for key in saved if key in ours and key != "depth_chunk" and saved[key] != ours[key])
+        differing = sorted(key for key in options if key in ours and key != "depth_chunk" and options[key] != ours[key])
         if differing:
             raise ValueError(f"init: {config.init} was trained with model options "
-                             f"{ {key: saved[key] for key in differing} }, this run has "
+                             f"{ {key: options[key] for key in differing} }, this run has "
                              f"{ {key: ours[key] for key in differing} } (give the same --config model options)")
     model.load_state_dict(state_dict, strict=True)
 

@@ -29,3 +29,15 @@ def test_missing_and_malformed_files(tmp_path):
     torch.save({"model": [1, 2, 3]}, tmp_path / "bad.ckpt")
     with pytest.raises(ValueError, match="bad.ckpt"):
         load_checkpoint(tmp_path / "bad.ckpt")
+
+
+def test_read_checkpoint_model_options_as_tuples(tmp_path):
+    from geomvs_models.checkpoint import read_checkpoint
+
+    path = tmp_path / "m.ckpt"
+    state = {"w": torch.zeros(2)}
+    torch.save({"model": state, "model_config": {"num_depths": [16, 8, 8], "view_weighting": "max"}}, path)
+    _, options = read_checkpoint(path)
+    assert options == {"num_depths": (16, 8, 8), "view_weighting": "max"}
+    torch.save({"model": state}, path)
+    assert read_checkpoint(path)[1] is None
