@@ -278,8 +278,6 @@ def write_synthetic_dtu(
     top, left = dtu_crop_offsets(raw_h, raw_w, (train_h, train_w))
     if not 0 <= int(test_light) < int(num_lights):
         raise ValueError(f"test_light: expected a light index in [0, {num_lights}), got {test_light}")
-    if not 0.0 <= float(checker_share) <= 1.0:
-        raise ValueError(f"checker_share: expected a probability in [0, 1], got {checker_share!r}")
     numbers = [int(s) for s in scans]
     if not numbers or len(set(numbers)) != len(numbers) or min(numbers) < 0:
         raise ValueError(f"scans: expected distinct non-negative scan numbers, got {list(scans)!r}")

@@ -347,9 +347,8 @@ def random_texture(seed: int, *, size: int = 256, checker_share: float = 0.1) ->
     """
     if not 0.0 <= float(checker_share) <= 1.0:
         raise ValueError(f"checker_share: expected a probability in [0, 1], got {checker_share!r}")
-    # 0.55 and 0.9 exactly for the default share: the same seed draws the same texture as before.
-    image_below, noise_below = (0.55, 0.9) if checker_share == 0.1 else (
-        0.55 / 0.9 * (1.0 - checker_share), 1.0 - checker_share)
+    # For the default share these are exactly 0.55 and 0.9, the thresholds of earlier releases.
+    image_below, noise_below = 0.55 / 0.9 * (1.0 - checker_share), 1.0 - checker_share
     rng = np.random.default_rng(seed)
     kind = rng.random()
     if kind < image_below:
