@@ -147,8 +147,9 @@ def _fuse(args: argparse.Namespace) -> int:
 def _plane_sweep(args: argparse.Namespace):
     from geomvs.pipeline import plane_sweep_estimator
 
-    if args.checkpoint:
-        raise SystemExit("geomvs predict: --checkpoint needs a learned --estimator")
+    for flag in ("checkpoint", "stage_depths", "interval_ratios"):
+        if getattr(args, flag) is not None:
+            raise SystemExit(f"geomvs predict: --{flag.replace('_', '-')} needs a learned --estimator")
     return plane_sweep_estimator(num_depths=args.num_depths, device=args.device)
 
 
@@ -231,6 +232,12 @@ def build_parser(
     predict.add_argument("--device", help="cpu, cuda, cuda:1, ... (default: cuda when available)")
     predict.add_argument("--depth-chunk", type=int, help="learned estimators: hypotheses warped at a time per cost "
                          "volume; bounds the cost volume's memory, same depth (default: all at once)")
+    predict.add_argument("--stage-depths", type=int, nargs=3, metavar="D",
+                         help="learned cascades: hypotheses per stage, coarse to fine (default: the checkpoint's, "
+                         "officially 48 32 8)")
+    predict.add_argument("--interval-ratios", type=float, nargs=3, metavar="R",
+                         help="learned cascades: each stage's hypothesis spacing in base intervals (default: the "
+                         "checkpoint's, officially 4 1 0.5)")
     predict.add_argument("--quiet", action="store_true", help="no progress bars")
     predict.set_defaults(run=lambda args: _predict(args, estimators))
 

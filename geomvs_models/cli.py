@@ -18,7 +18,11 @@ __all__ = ["main"]
 def _transmvsnet(args: argparse.Namespace):
     from geomvs_models.inference import transmvsnet_estimator
 
-    return transmvsnet_estimator(args.checkpoint, device=args.device, depth_chunk=args.depth_chunk)
+    search = {"num_depths": args.stage_depths, "interval_ratios": args.interval_ratios}
+    try:
+        return transmvsnet_estimator(args.checkpoint, device=args.device, depth_chunk=args.depth_chunk, **search)
+    except ValueError as error:  # the configuration's own message names the option
+        raise SystemExit(f"geomvs predict: --stage-depths / --interval-ratios: {error}") from error
 
 
 def _transmvsnet_demo(args: argparse.Namespace, config):

@@ -75,3 +75,51 @@ def test_predict_refuses_a_bad_depth_chunk(tmp_path):
     with pytest.raises(SystemExit, match="--depth-chunk"):
         main(["predict", "--data", str(tmp_path), "--scans", "x", "--out", str(tmp_path / "o"),
               "--estimator", "transmvsnet", "--depth-chunk", "0", "--quiet"])
+
+
+def test_the_depth_search_can_change_at_inference(tmp_path):
+    """``num_depths`` / ``interval_ratios`` override the checkpoint's search, the same weights: stage ``s`` then
+    spans ``num_depths[s] * interval_ratios[s]`` base intervals around the previous stage's depth."""
+    import torch
+    from torch.utils.data import default_collate
+
+    from geomvs.data import DTUTestDataset
+    from geomvs_models.inference import load_transmvsnet
+
+    syn = write_synthetic_dtu(tmp_path / "dtu", scans=(1,), num_views=3, train_size=(64, 80), raw_size=(128, 160),
+                              num_src=2, num_points=2000)
+    batch = default_collate([DTUTestDataset(syn.testing_root, ["scan1"], nviews=3, max_h=64, max_w=96)[0]])
+    values = batch["depth_values"][0].double()
+    base = float(values[-1] - values[0]) / 192
+    for search in ({}, {"num_depths": (48, 48, 16), "interval_ratios": (4, 2, 1)}):
+        model = load_transmvsnet(CHECKPOINT, **search)
+        depths, ratios = search.get("num_depths", (48, 32, 8)), search.get("interval_ratios", (4.0, 1.0, 0.5))
+        assert model.config.num_depths == depths and model.config.interval_ratios == tuple(map(float, ratios))
+        with torch.no_grad():
+            out = model(batch["imgs"], batch["proj_matrices"], batch["depth_values"])
+        for index in (1, 2):
+            hypotheses = out[f"stage{index + 1}"]["depth_values"][0].double()
+            assert hypotheses.shape[0] == depths[index]
+            span = hypotheses[-1] - hypotheses[0]
+            torch.testing.assert_close(span, torch.full_like(span, depths[index] * ratios[index] * base),
+                                       rtol=1e-4, atol=1e-3)
+
+
+def test_predict_passes_the_depth_search_on_and_names_bad_values(tmp_path, monkeypatch):
+    import pytest
+
+    import geomvs_models.inference as inference
+
+    seen = {}
+    monkeypatch.setattr(inference, "transmvsnet_estimator", lambda checkpoint, **options: seen.update(options))
+    common = ["predict", "--data", str(tmp_path), "--scans", "x", "--out", str(tmp_path / "o"), "--quiet"]
+    with pytest.raises(FileNotFoundError):  # past the estimator, at the missing data set
+        main(common + ["--estimator", "transmvsnet", "--stage-depths", "48", "48", "16",
+                       "--interval-ratios", "4", "2", "1"])
+    assert seen["num_depths"] == [48, 48, 16] and seen["interval_ratios"] == [4.0, 2.0, 1.0]
+    monkeypatch.undo()
+    with pytest.raises(SystemExit, match="--stage-depths.*multiples of 8"):
+        main(common + ["--estimator", "transmvsnet", "--checkpoint", str(CHECKPOINT),
+                       "--stage-depths", "48", "30", "8"])
+    with pytest.raises(SystemExit, match="--interval-ratios needs a learned --estimator"):
+        main(common + ["--interval-ratios", "4", "2", "1"])
