@@ -11,7 +11,7 @@
 #   1. data:     32 training scans (DTU training layout, 128x160) and 4 held-out scans 101-104 never seen in
 #                training (DTU testing layout with ground-truth depth, point clouds and observation masks), rendered
 #                twice: at 256x320, twice the training resolution (the official DTU testing, 1152x1600 after
-#                training at 512x640, is 2.25 times), and at the training resolution 128x160; then 40 more training
+#                training at 512x640, is 2.25 and 2.5 times), and at the training resolution 128x160; then 40 more training
 #                scans 33-72 where half the surfaces are checkers (checker_share 0.5 instead of 0.1), many finer
 #                than the 1/4-resolution first stage resolves
 #   2. train:    3600 steps of batch 2 (7200 samples, two thirds of one epoch), 3 views, 128x160 crops,
