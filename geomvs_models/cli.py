@@ -17,12 +17,14 @@ __all__ = ["main"]
 
 def _transmvsnet(args: argparse.Namespace):
     from geomvs_models.inference import transmvsnet_estimator
+    from geomvs_models.transmvsnet import TransMVSNetConfig
 
     search = {"num_depths": args.stage_depths, "interval_ratios": args.interval_ratios}
-    try:
-        return transmvsnet_estimator(args.checkpoint, device=args.device, depth_chunk=args.depth_chunk, **search)
+    try:  # the flags alone, before any file is read, so that only their errors are blamed on them
+        TransMVSNetConfig(**{name: tuple(value) for name, value in search.items() if value is not None})
     except ValueError as error:  # the configuration's own message names the option
         raise SystemExit(f"geomvs predict: --stage-depths / --interval-ratios: {error}") from error
+    return transmvsnet_estimator(args.checkpoint, device=args.device, depth_chunk=args.depth_chunk, **search)
 
 
 def _transmvsnet_demo(args: argparse.Namespace, config):
