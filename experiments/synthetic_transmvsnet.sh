@@ -20,8 +20,8 @@
 #                official loss
 #      tune:     1800 steps on the 40 checkered scans from those weights (--init: fresh Adam and schedule),
 #                lr 2.5e-4 after a 100-step warm-up, halved at steps 1300 and 1600 (TUNE_STEPS=0: skip)
-#   3. predict:  TransMVSNet and the plane sweep on the same held-out scans, views and pairs (5 views), at each
-#                of the two resolutions
+#   3. predict:  TransMVSNet with the official and with a wide depth search (the same weights, see wide_search)
+#                and the plane sweep on the same held-out scans, views and pairs (5 views), at each resolution
 #   4. fuse:     the same geometric fusion for both (confidence > 0.3, 5 of the 10 sources of the data
 #                set's pair.txt agreeing: the official rule)
 #   5. evaluate: depth (finest stage) and point cloud per scan -> {WORK_DIR}/comparison_2x.json (256x320) and
@@ -82,11 +82,13 @@ wide_search=(--stage-depths 48 48 16 --interval-ratios 4 2 1)
 compare() {
   local data=$1 predict=$2 json=$3
   for method in transmvsnet transmvsnet-wide plane-sweep; do
-    local out="$predict/$method" marker="$predict/$method/done" options=(--estimator "$method")
+    local out="$predict/$method" options marker
     case $method in
-      transmvsnet) options+=(--checkpoint "$weights") ;;
+      transmvsnet) options=(--estimator transmvsnet --checkpoint "$weights") ;;
       transmvsnet-wide) options=(--estimator transmvsnet --checkpoint "$weights" "${wide_search[@]}") ;;
+      plane-sweep) options=(--estimator plane-sweep) ;;
     esac
+    marker="$out/done"
     [ "$method" != plane-sweep ] && marker="$out/done-$steps-$tune_steps"  # new weights, new predictions
     if [ ! -f "$marker" ]; then
       rm -rf "$out"
