@@ -9,6 +9,11 @@ correlation, aggregation).
     python benchmarks/bench_transmvsnet.py                 # CPU, 2 threads, V=5, 256x320 and 512x640
     python benchmarks/bench_transmvsnet.py --device cuda --dtype bf16 fp16 fp32   # on a GPU
     python benchmarks/bench_transmvsnet.py --depth-chunk 0 4 --sizes 512x640  # predict's --depth-chunk
+    python benchmarks/bench_transmvsnet.py --dtype fp32 bf16 --sizes 256x320   # bf16 autocast beside float32
+
+Under autocast the geometry, the cost volumes, their 3D regularisation and the probabilities stay in float32
+(geomvs.precision); the feature net, the transformer's projections and the view-weight net take the
+reduced type.
 """
 
 from __future__ import annotations
@@ -169,6 +174,7 @@ def main() -> None:
             "torch": torch.__version__, "threads": args.threads}
     name = "transmvsnet_forward" + ("" if args.device == "cpu" else f"_{args.device.split(':')[0]}")
     name += "" if args.depth_chunk == [0] else "_depth_chunk"
+    name += "" if args.dtype == ["fp32"] else "_" + "_".join(args.dtype)
     name += ".json"
     (RESULTS / name).write_text(json.dumps({"meta": meta, "records": records}, indent=2))
 

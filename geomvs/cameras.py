@@ -26,6 +26,7 @@ from kornia.geometry.conversions import convert_points_to_homogeneous
 from kornia.geometry.linalg import transform_points
 
 from geomvs._checks import check_finite, check_shapes
+from geomvs.precision import full_precision
 
 __all__ = [
     "MultiViewCameras",
@@ -43,6 +44,7 @@ __all__ = [
 ResizeConvention = Literal["corner", "center"]
 
 
+@full_precision
 def scale_intrinsics(
     intrinsics: torch.Tensor, scale_x: float, scale_y: float | None = None, *, convention: ResizeConvention = "corner"
 ) -> torch.Tensor:
@@ -74,6 +76,7 @@ def scale_intrinsics(
     return scaled
 
 
+@full_precision
 def crop_intrinsics(intrinsics: torch.Tensor, top: float, left: float) -> torch.Tensor:
     """Intrinsics of the crop whose pixel ``(0, 0)`` is pixel ``(left, top)`` of the original.
 
@@ -92,6 +95,7 @@ def crop_intrinsics(intrinsics: torch.Tensor, top: float, left: float) -> torch.
     return cropped
 
 
+@full_precision
 def projection_matrix(intrinsics: torch.Tensor, extrinsics: torch.Tensor) -> torch.Tensor:
     """The 4x4 projection ``[K R | K t; 0 0 0 1]`` mapping world points to ``(u z, v z, z, 1)``.
 
@@ -116,6 +120,7 @@ def _check_same_batch(batch_shapes: dict[str, torch.Size]) -> None:
         raise ValueError(f"leading (batch) dimensions must match, got {found}")
 
 
+@full_precision
 def pixel_transform(
     ref_intrinsics: torch.Tensor,
     ref_extrinsics: torch.Tensor,
@@ -157,6 +162,7 @@ def pixel_transform(
     return src_proj @ torch.linalg.inv(ref_proj)
 
 
+@full_precision
 def relative_transform(dst_from_world: torch.Tensor, src_from_world: torch.Tensor) -> torch.Tensor:
     """The rigid transform ``dst_from_src = dst_from_world @ src_from_world^-1``.
 
@@ -171,6 +177,7 @@ def relative_transform(dst_from_world: torch.Tensor, src_from_world: torch.Tenso
     return dst_from_world @ torch.linalg.inv(src_from_world)
 
 
+@full_precision
 def camera_centers(extrinsics: torch.Tensor) -> torch.Tensor:
     """World positions of the camera centres, ``-R^T t``.
 
@@ -187,6 +194,7 @@ def camera_centers(extrinsics: torch.Tensor) -> torch.Tensor:
     return -(rotation.transpose(-1, -2) @ translation)[..., 0]
 
 
+@full_precision
 def project(points: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Project world points into a camera.
 
@@ -215,6 +223,7 @@ def project(points: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Te
     return pixels, depth
 
 
+@full_precision
 def unproject(
     pixels: torch.Tensor, depth: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor
 ) -> torch.Tensor:
@@ -242,6 +251,7 @@ def unproject(
     return transform_points(torch.linalg.inv(extrinsics), rays * depth[..., None])
 
 
+@full_precision
 def depth_to_points(depth: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor) -> torch.Tensor:
     """World points of every pixel of a depth map.
 

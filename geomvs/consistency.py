@@ -22,6 +22,7 @@ import torch.nn.functional as F
 
 from geomvs._checks import check_finite, check_shapes
 from geomvs.cameras import pixel_transform, projection_matrix
+from geomvs.precision import full_precision
 
 __all__ = [
     "Reprojection",
@@ -270,6 +271,7 @@ def _averaged(
     return mean[:, 2].reshape(batch, height, width), points.transpose(1, 2).reshape(batch, height, width, 3)
 
 
+@full_precision
 def reproject_depth(
     ref_depth: torch.Tensor,
     src_depths: torch.Tensor,
@@ -322,6 +324,7 @@ def reproject_depth(
     )
 
 
+@full_precision
 def geometric_consistency(
     ref_depth: torch.Tensor,
     src_depths: torch.Tensor,
@@ -362,6 +365,7 @@ def geometric_consistency(
     return GeometricConsistency(masks, count, mean_depth, points)
 
 
+@full_precision
 def filter_depth(
     ref_depth: torch.Tensor,
     src_depths: torch.Tensor,
@@ -409,6 +413,7 @@ def filter_depth(
     return FilteredDepth(mask, result.depth, result.points, result.num_consistent)
 
 
+@full_precision
 def dynamic_consistency(
     ref_depth: torch.Tensor,
     src_depths: torch.Tensor,

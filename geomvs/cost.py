@@ -1,6 +1,8 @@
 """Matching costs between the reference view and warped source views, and their aggregation over views.
 
-Similarities are "higher is better" (correlations); the variance cost is "lower is better".
+Similarities are "higher is better" (correlations); the variance cost is "lower is better". Costs are
+computed in float32 or wider whatever the caller's autocast, and returned so (see :mod:`geomvs.precision`):
+a mean over channels or views in bfloat16 loses the differences between neighbouring hypotheses.
 """
 
 from __future__ import annotations
@@ -10,6 +12,7 @@ from typing import Callable, NamedTuple
 import torch
 
 from geomvs._checks import check_shapes
+from geomvs.precision import at_least_float32, autocast_disabled, full_precision
 from geomvs.warping import MIN_SOURCE_DEPTH, _warp_chunks
 
 __all__ = [
@@ -25,6 +28,7 @@ __all__ = [
 ViewWeights = torch.Tensor | str | Callable[[torch.Tensor], torch.Tensor] | None
 
 
+@full_precision
 def pairwise_correlation(ref_features: torch.Tensor, warped: torch.Tensor) -> torch.Tensor:
     """Mean over channels of reference x warped source features (TransMVSNet's similarity).
 
@@ -39,6 +43,7 @@ def pairwise_correlation(ref_features: torch.Tensor, warped: torch.Tensor) -> to
     return (warped * ref_features[:, :, None]).mean(1)
 
 
+@full_precision
 def groupwise_correlation(ref_features: torch.Tensor, warped: torch.Tensor, groups: int) -> torch.Tensor:
     """Group-wise correlation: channels split into G groups, mean product within each group.
 
@@ -59,6 +64,7 @@ def groupwise_correlation(ref_features: torch.Tensor, warped: torch.Tensor, grou
     return product.view(batch, groups, channels // groups, depth, height, width).mean(2)
 
 
+@full_precision
 def variance_cost(ref_features: torch.Tensor, warped: torch.Tensor) -> torch.Tensor:
     """MVSNet's variance cost over the reference and all warped source views.
 
@@ -77,6 +83,7 @@ def variance_cost(ref_features: torch.Tensor, warped: torch.Tensor) -> torch.Ten
     return total_sq / views - (total / views).pow(2)
 
 
+@full_precision
 def max_correlation_weights(similarities: torch.Tensor) -> torch.Tensor:
     """The paper's per-pixel view weights: each view's maximum correlation over depth, clamped at 0.
 
@@ -92,6 +99,7 @@ def max_correlation_weights(similarities: torch.Tensor) -> torch.Tensor:
     return similarities.amax(dim=2).clamp_min(0)
 
 
+@full_precision
 def aggregate_views(similarities: torch.Tensor, weights: torch.Tensor | None = None, *, eps: float = 1e-5) -> torch.Tensor:
     """Weighted average over source views, ``sum(w * s) / (eps + sum(w))`` (plain mean without weights).
 
@@ -152,7 +160,8 @@ def correlation_volume(
         eps: added to the weight sum.
 
     Returns:
-        :class:`CostVolume` with volume `(B, D, H, W)` and view_weights `(B, S, H, W)`.
+        :class:`CostVolume` with volume `(B, D, H, W)` and view_weights `(B, S, H, W)`, float32 or wider
+        whatever the autocast (a ``view_weights`` callable runs under the caller's autocast).
     """
     specs = {
         "ref_features": (ref_features, "B C H W"),
@@ -169,6 +178,7 @@ def correlation_volume(
     if depth_chunk is not None and depth_chunk < 1:
         raise ValueError(f"depth_chunk: expected a positive chunk size or None, got {depth_chunk}")
 
+    ref_features = at_least_float32(ref_features)
     weighted_sum = 0
     weight_sum = eps
     weights = []
@@ -179,11 +189,12 @@ def correlation_volume(
         if view_weights is None:
             weight = torch.ones_like(similarity[:, 0])
         elif isinstance(view_weights, torch.Tensor):
-            weight = view_weights[:, view]
+            weight = at_least_float32(view_weights[:, view])
         elif view_weights == "max":
             weight = similarity.amax(dim=1).clamp_min(0)
         else:
-            weight = view_weights(similarity)
+            # A learned weight network runs under the caller's autocast, like any other layer.
+            weight = at_least_float32(view_weights(similarity))
             check_shapes({"hypotheses": (hypotheses, "B D H W"), "view_weights(similarity)": (weight, "B H W")})
         weights.append(weight)
         weighted_sum = weighted_sum + similarity * weight[:, None]
@@ -206,16 +217,20 @@ def _view_similarity(
     )
     if depth_chunk is None or depth_chunk >= num_depths:
         return _correlate(ref_features, next(chunks)[2])
-    dtype = torch.promote_types(ref_features.dtype, src_features.dtype)
-    similarity = ref_features.new_empty(batch, num_depths, height, width, dtype=dtype)
+    similarity = None
     for start, stop, warped, _ in chunks:
-        similarity[:, start:stop] = _correlate(ref_features, warped)
+        chunk = _correlate(ref_features, warped)
+        if similarity is None:
+            similarity = chunk.new_empty(batch, num_depths, height, width)
+        similarity[:, start:stop] = chunk
     return similarity
 
 
 def _correlate(ref_features: torch.Tensor, warped: torch.Tensor) -> torch.Tensor:
-    """:func:`pairwise_correlation` without the checks; in place on ``warped`` when no gradient needs it."""
-    needs_grad = torch.is_grad_enabled() and (warped.requires_grad or ref_features.requires_grad)
-    if needs_grad or warped.dtype != ref_features.dtype:
-        return (warped * ref_features[:, :, None]).mean(1)
-    return warped.mul_(ref_features[:, :, None]).mean(1)
+    """:func:`pairwise_correlation` without the checks, autocast off; in place on ``warped`` when no gradient
+    needs it. ``ref_features`` is float32 or wider (``warped`` is, coming from ``_warp_chunks``)."""
+    with autocast_disabled(warped):
+        needs_grad = torch.is_grad_enabled() and (warped.requires_grad or ref_features.requires_grad)
+        if needs_grad or warped.dtype != ref_features.dtype:
+            return (warped * ref_features[:, :, None]).mean(1)
+        return warped.mul_(ref_features[:, :, None]).mean(1)

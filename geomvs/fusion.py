@@ -25,6 +25,7 @@ from geomvs._checks import check_shapes
 from geomvs.cameras import unproject
 from geomvs.consistency import FilteredDepth, dynamic_consistency, filter_depth
 from geomvs.ply import write_ply
+from geomvs.precision import at_least_float32
 
 __all__ = [
     "FusionView",
@@ -101,7 +102,8 @@ def _as_view(view_id: int, view: FusionView, device: torch.device | str | None) 
     view = FusionView(*view)
 
     def tensor(x):
-        return None if x is None else torch.as_tensor(x, device=device)
+        # float16 / bfloat16 maps are fused in float32: pixel coordinates need its precision.
+        return None if x is None else at_least_float32(torch.as_tensor(x, device=device))
 
     depth, intrinsics, extrinsics, image, confidence = (tensor(x) for x in view)
     specs = {"depth": (depth, "H W"), "intrinsics": (intrinsics, "3 3"), "extrinsics": (extrinsics, "4 4")}

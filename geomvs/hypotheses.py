@@ -14,6 +14,7 @@ import torch
 import torch.nn.functional as F
 
 from geomvs._checks import check_depth_range, check_finite, check_shapes
+from geomvs.precision import full_precision
 
 __all__ = [
     "uniform_hypotheses",
@@ -33,6 +34,7 @@ def _as_batch(value: torch.Tensor | float, like: torch.Tensor, name: str) -> tor
     return tensor
 
 
+@full_precision
 def uniform_hypotheses(
     depth_min: torch.Tensor, depth_max: torch.Tensor, num_depths: int, *, height: int, width: int
 ) -> torch.Tensor:
@@ -61,6 +63,7 @@ def uniform_hypotheses(
     return samples[:, :, None, None].expand(-1, -1, height, width).contiguous()
 
 
+@full_precision
 def inverse_depth_hypotheses(
     depth_min: torch.Tensor, depth_max: torch.Tensor, num_depths: int, *, height: int, width: int
 ) -> torch.Tensor:
@@ -86,6 +89,7 @@ def inverse_depth_hypotheses(
     return (1.0 / inv)[:, :, None, None].expand(-1, -1, height, width).contiguous()
 
 
+@full_precision
 def cascade_hypotheses(
     depth: torch.Tensor,
     num_depths: int,
@@ -136,6 +140,7 @@ def cascade_hypotheses(
     return low[:, None] + steps * spacing[:, None]
 
 
+@full_precision
 def resize_hypotheses(hypotheses: torch.Tensor, height: int, width: int) -> torch.Tensor:
     """Resize a hypothesis stack spatially, keeping D (trilinear, ``align_corners=False``, as the official code).
 
@@ -154,6 +159,7 @@ def resize_hypotheses(hypotheses: torch.Tensor, height: int, width: int) -> torc
     return resized[:, 0]
 
 
+@full_precision
 def upsample_depth(depth: torch.Tensor, height: int, width: int) -> torch.Tensor:
     """Bilinearly resize a depth map (``align_corners=False``, as the official cascade).
 

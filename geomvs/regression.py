@@ -6,6 +6,7 @@ import torch
 import torch.nn.functional as F
 
 from geomvs._checks import check_shapes
+from geomvs.precision import full_precision
 
 __all__ = ["winner_take_all", "soft_argmin", "max_probability", "mvsnet_confidence", "entropy"]
 
@@ -17,6 +18,7 @@ def _check(prob_volume: torch.Tensor, hypotheses: torch.Tensor | None = None) ->
     check_shapes(specs)
 
 
+@full_precision
 def winner_take_all(prob_volume: torch.Tensor, hypotheses: torch.Tensor) -> torch.Tensor:
     """The hypothesis of highest probability at every pixel (TransMVSNet's depth). Not differentiable.
 
@@ -36,6 +38,7 @@ def winner_take_all(prob_volume: torch.Tensor, hypotheses: torch.Tensor) -> torc
     return torch.gather(hypotheses, 1, index)[:, 0]
 
 
+@full_precision
 def soft_argmin(prob_volume: torch.Tensor, hypotheses: torch.Tensor) -> torch.Tensor:
     """The expected depth ``sum_d p_d * depth_d`` (MVSNet's soft argmin over a softmax volume).
 
@@ -50,6 +53,7 @@ def soft_argmin(prob_volume: torch.Tensor, hypotheses: torch.Tensor) -> torch.Te
     return (prob_volume * hypotheses).sum(1)
 
 
+@full_precision
 def max_probability(prob_volume: torch.Tensor) -> torch.Tensor:
     """The largest probability at every pixel (TransMVSNet's photometric confidence).
 
@@ -63,6 +67,7 @@ def max_probability(prob_volume: torch.Tensor) -> torch.Tensor:
     return prob_volume.amax(dim=1)
 
 
+@full_precision
 def mvsnet_confidence(prob_volume: torch.Tensor) -> torch.Tensor:
     """MVSNet's photometric confidence: probability mass of the 4 hypotheses around the expectation.
 
@@ -84,6 +89,7 @@ def mvsnet_confidence(prob_volume: torch.Tensor) -> torch.Tensor:
     return torch.gather(window_sums, 1, index)[:, 0]
 
 
+@full_precision
 def entropy(prob_volume: torch.Tensor) -> torch.Tensor:
     """Shannon entropy (nats) of the distribution over hypotheses, with ``0 log 0 = 0``.
 

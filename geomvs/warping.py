@@ -5,7 +5,9 @@ For reference pixel ``(u, v)`` and hypothesis ``d``, the source point is ``T @ (
 bilinear interpolation with zero padding (``grid_sample``, ``align_corners=True``: integer pixel
 centres). Points with source depth below ``min_depth`` (behind or at the camera) read zero.
 
-Everything is differentiable in the features, the depths and the transform (hence the poses).
+Everything is differentiable in the features, the depths and the transform (hence the poses). Under
+autocast the grid and the bilinear sampling are computed in float32 (see :mod:`geomvs.precision`); warped
+features come back in the source features' dtype.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ import torch.nn.functional as F
 
 from geomvs._checks import check_shapes
 from geomvs.cameras import homogeneous_pixels
+from geomvs.precision import at_least_float32, autocast_disabled, full_precision
 
 __all__ = ["Warped", "sampling_grid", "warp_features"]
 
@@ -37,6 +40,7 @@ class Warped(NamedTuple):
     valid: torch.Tensor
 
 
+@full_precision
 def sampling_grid(
     depths: torch.Tensor,
     src_pix_from_ref_pix: torch.Tensor,
@@ -56,7 +60,7 @@ def sampling_grid(
 
     Returns:
         ``(grid, valid)``: shapes `(B, D * H, W, 2)` (x, y in ``[-1, 1]`` for ``align_corners=True``; far
-        outside for points behind the camera) and `(B, D, H, W)` bool.
+        outside for points behind the camera), float32 or wider, and `(B, D, H, W)` bool.
     """
     check_shapes({"depths": (depths, "B D H W"), "src_pix_from_ref_pix": (src_pix_from_ref_pix, "B 4 4")})
     rays, translation = _rays(src_pix_from_ref_pix, depths.shape[2], depths.shape[3])
@@ -129,7 +133,8 @@ def warp_features(
         min_depth: source depths below this read zero.
 
     Returns:
-        :class:`Warped` with features `(B, C, D, H, W)` and valid `(B, D, H, W)`.
+        :class:`Warped` with features `(B, C, D, H, W)` in the dtype of ``src_features`` (sampled in float32
+        or wider, whatever the autocast) and valid `(B, D, H, W)`.
 
     >>> feats = torch.rand(1, 4, 6, 8)
     >>> depths = torch.ones(1, 3, 6, 8)
@@ -149,7 +154,7 @@ def warp_features(
     chunks = _warp_chunks(src_features, depths, src_pix_from_ref_pix, depth_chunk, min_depth, with_valid=True)
     if depth_chunk is None or depth_chunk >= num_depths:
         _, _, features, valid = next(chunks)
-        return Warped(features, valid)
+        return Warped(features.to(src_features.dtype), valid)
     # Filling preallocated outputs keeps the peak at output + one chunk (a cat would hold two outputs).
     features = src_features.new_empty(batch, channels, num_depths, height, width)
     valid = torch.empty(batch, num_depths, height, width, dtype=torch.bool, device=depths.device)
@@ -169,23 +174,29 @@ def _warp_chunks(
 ) -> Iterator[tuple[int, int, torch.Tensor, torch.Tensor | None]]:
     """Yield ``(start, stop, features (B, C, stop - start, H, W), valid or None)`` per chunk of hypotheses.
 
-    Shapes are checked by the callers. The rays are rotated once for all chunks.
+    Shapes are checked by the callers. The rays are rotated once for all chunks. Grids and samples are
+    computed with autocast off, in float32 or wider (the features are upcast, the result is not cast
+    back); autocast is off only while a chunk is computed, not while the caller holds it.
     """
     batch, channels = src_features.shape[:2]
     num_depths, height, width = depths.shape[1:]
     src_height, src_width = src_features.shape[2:]
     chunk = num_depths if depth_chunk is None else min(depth_chunk, num_depths)
-    rays, translation = _rays(src_pix_from_ref_pix.to(depths.dtype), height, width)
+    depths = at_least_float32(depths)
+    with autocast_disabled(src_features, depths):
+        rays, translation = _rays(src_pix_from_ref_pix.to(depths.dtype), height, width)
+    src_features = at_least_float32(src_features)
     if channels >= 8:
         # Same result, bit for bit; with channels innermost the four corners of all channels share a few cache
         # lines, which makes grid_sample 10-30% faster on CPU for feature maps (not for 1-3 channel images).
         src_features = src_features.contiguous(memory_format=torch.channels_last)
     for start in range(0, num_depths, chunk):
         stop = min(start + chunk, num_depths)
-        grid, valid = _grid(
-            depths[:, start:stop], rays, translation, src_height, src_width, min_depth, with_valid=with_valid
-        )
-        sampled = F.grid_sample(
-            src_features, grid.to(src_features.dtype), mode="bilinear", padding_mode="zeros", align_corners=True
-        )
+        with autocast_disabled(src_features, depths):
+            grid, valid = _grid(
+                depths[:, start:stop], rays, translation, src_height, src_width, min_depth, with_valid=with_valid
+            )
+            sampled = F.grid_sample(
+                src_features, grid.to(src_features.dtype), mode="bilinear", padding_mode="zeros", align_corners=True
+            )
         yield start, stop, sampled.view(batch, channels, stop - start, height, width), valid

@@ -25,6 +25,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from geomvs._checks import check_shapes
+from geomvs.precision import full_precision
 
 __all__ = [
     "AttentionFn",
@@ -54,24 +55,47 @@ def _check_qkv(queries: torch.Tensor, keys: torch.Tensor, values: torch.Tensor) 
     return dims
 
 
+class _EluPlusOne(torch.autograd.Function):
+    """elu(x) + 1 with elu's derivative written out, so it is the same on every torch version.
+
+    Forward as ``max(x, 0) + exp(min(x, 0))``: ATen's elu goes through expm1, several times slower than exp on
+    CPU, and this form keeps its relative precision for very negative x. The derivative of that expression
+    at x = 0 would hang on the boundary gradients of threshold / clamp, which torch releases have changed;
+    elu's derivative is 1 for x > 0 and exp(x) = elu(x) + 1 for x <= 0, so it is ``min(out, 1)`` everywhere
+    (1 at x = 0) and only the output needs saving.
+    """
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        out = F.threshold(x, 0.0, 0.0).add_(x.clamp(max=0).exp_())
+        ctx.save_for_backward(out)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        (out,) = ctx.saved_tensors
+        return grad * out.clamp(max=1)
+
+
 def elu_feature_map(x: torch.Tensor) -> torch.Tensor:
     """The positive feature map of linear attention, elu(x) + 1, elementwise.
 
-    Evaluated as ``max(x, 0) + exp(min(x, 0))``: the same function and derivative (values within
-    one rounding of 1), because ATen's elu goes through expm1, several times slower than exp on
-    CPU. Unlike ``elu(x) + 1`` it keeps its relative precision for very negative x.
+    Value and derivative equal elu's (values within one rounding of ``F.elu(x) + 1``, derivative 1 at
+    x = 0) on every torch version; see ``_EluPlusOne``.
 
     Args:
         x: any shape.
 
     Returns:
         Same shape as `x`, values > 0.
+
+    >>> elu_feature_map(torch.tensor([-1.0, 0.0, 2.0])).tolist() == [torch.tensor(-1.0).exp().item(), 1.0, 3.0]
+    True
     """
-    # threshold (unlike relu) saves its input, not its result, so its result can take the sum in
-    # place; its gradient at x = 0 is 0, which leaves elu's derivative there, 1, to the exp term
-    return F.threshold(x, 0.0, 0.0).add_(x.clamp(max=0).exp_())
+    return _EluPlusOne.apply(x)
 
 
+@full_precision
 def linear_attention(
     queries: torch.Tensor, keys: torch.Tensor, values: torch.Tensor, *, eps: float = _EPS
 ) -> torch.Tensor:
@@ -80,9 +104,12 @@ def linear_attention(
     Per head, with ``Q = elu(q) + 1`` and ``K = elu(k) + 1``: ``KV = sum_s K[s] V[s]^T / S``,
     ``den = Q . sum_s K[s] / S + eps / S`` and ``out = (Q KV) / den``. That is the official
     ``(Q KV') * S / (Q . sum_s K[s] + eps)`` with ``KV'`` computed from ``V / S`` (its float16
-    overflow guard), the S moved into the denominator, which keeps it bounded in float16 as well.
-    In float16 the values are divided by S before the contraction, as officially; in wider types
-    the 1/S is applied to the small `KV` instead, saving a pass over the values.
+    overflow guard), the S moved into the denominator; the 1/S is applied to the small `KV`, saving
+    a pass over the values.
+
+    Computed in float32 (float64 stays float64) with autocast off, whatever the inputs' dtype: sums
+    over tens of thousands of tokens in bfloat16 or float16 lose the attention (see
+    :mod:`geomvs.precision`).
 
     The heads are contracted all at once: one matmul ``[H*D, S] @ [S, H*Dv]`` gives every head pair
     and the off-diagonal blocks are zeroed; the key means, repeated over each head's Dv columns,
@@ -98,7 +125,7 @@ def linear_attention(
         eps: added to the official normaliser (official value 1e-6).
 
     Returns:
-        `[N, L, H, Dv]`, contiguous.
+        `[N, L, H, Dv]`, contiguous, float32 or wider.
 
     Raises:
         ValueError: if the shapes disagree or there is no source token (S = 0).
@@ -110,17 +137,12 @@ def linear_attention(
     n, length, heads, dim, dim_v, src = dims["N"], dims["L"], dims["H"], dims["D"], dims["Dv"], dims["S"]
     q = elu_feature_map(queries).reshape(n, length, heads * dim)  # [N, L, H*D]
     k = elu_feature_map(keys).reshape(n, src, heads * dim)  # [N, S, H*D]
-    if values.dtype == torch.float16:
-        v, kv_scale = values / src, 1.0  # K^T V itself could overflow
-    else:
-        v, kv_scale = values, 1.0 / src
-    v = v.reshape(n, src, heads * dim_v)  # [N, S, H*Dv]
+    v = values.reshape(n, src, heads * dim_v)  # [N, S, H*Dv]
 
     head_k = torch.arange(heads * dim, device=q.device) // dim
     head_v = torch.arange(heads * dim_v, device=q.device) // dim_v
     same_head = (head_k[:, None] == head_v[None, :]).to(q.dtype)  # [H*D, H*Dv]
-    kv = torch.matmul(k.transpose(1, 2), v) * (same_head * kv_scale)  # [N, H*D, H*Dv]
-    # mean, not sum: its wide accumulator keeps float16 key sums from overflowing
+    kv = torch.matmul(k.transpose(1, 2), v) * (same_head * (1.0 / src))  # [N, H*D, H*Dv]
     k_norm = k.mean(dim=1)[:, :, None] * same_head  # [N, H*D, H*Dv]
 
     num_den = torch.matmul(q, torch.cat([kv, k_norm], dim=2))  # [N, L, 2*H*Dv]
@@ -129,6 +151,7 @@ def linear_attention(
     return (num / den.add_(eps / src)).view(n, length, heads, dim_v)
 
 
+@full_precision
 def linear_attention_einsum(
     queries: torch.Tensor, keys: torch.Tensor, values: torch.Tensor, *, eps: float = _EPS
 ) -> torch.Tensor:
@@ -158,6 +181,7 @@ def linear_attention_einsum(
     return torch.einsum("nlhd,nhdv,nlh->nlhv", q, kv, z) * src
 
 
+@full_precision
 def linear_attention_dense(
     queries: torch.Tensor, keys: torch.Tensor, values: torch.Tensor, *, eps: float = _EPS
 ) -> torch.Tensor:
@@ -188,7 +212,8 @@ def softmax_attention(queries: torch.Tensor, keys: torch.Tensor, values: torch.T
     """Standard softmax attention, ``softmax(q k^T / sqrt(D)) v`` per head, through SDPA.
 
     Not what TransMVSNet uses; offered for comparison. Its cost is quadratic in the token count
-    (PyTorch's flash kernels avoid materialising the `[L, S]` matrix, not the work).
+    (PyTorch's flash kernels avoid materialising the `[L, S]` matrix, not the work). Unlike the linear
+    attentions it runs in the caller's precision: SDPA's kernels accumulate in float32 themselves.
 
     Args:
         queries: `[N, L, H, D]`.
@@ -269,4 +294,6 @@ class AttentionLayer(nn.Module):
         queries = split_heads(self.query_projection(x), heads)  # [N, L, H, D]
         keys = split_heads(self.key_projection(source), heads)  # [N, S, H, D]
         values = split_heads(self.value_projection(source), heads)  # [N, S, H, D]
-        return self.out_projection(merge_heads(self.attention(queries, keys, values)))
+        # The attention is computed in float32; under autocast its result goes back to the projections' dtype.
+        attended = self.attention(queries, keys, values).to(values.dtype)
+        return self.out_projection(merge_heads(attended))

@@ -64,9 +64,8 @@ class EncoderLayer(nn.Module):
         Returns:
             `(N, L, C)`.
         """
-        # the attention and linear2 outputs are fresh and unused by their backward: add in place
-        x = self.norm1(self.attention(x, source).add_(x))
-        return self.norm2(self.linear2(F.relu(self.linear1(x), inplace=True)).add_(x))
+        x = self.norm1(_residual(x, self.attention(x, source)))
+        return self.norm2(_residual(x, self.linear2(F.relu(self.linear1(x), inplace=True))))
 
 
 class FMT(nn.Module):
@@ -215,6 +214,15 @@ class FMTWithPathway(nn.Module):
         out2 = self.smooth_1(_upsample_add(self.dim_reduction_1(out1.flatten(0, 1)), stage2.flatten(0, 1)))
         out3 = self.smooth_2(_upsample_add(self.dim_reduction_2(out2), stage3.flatten(0, 1)))
         return FMTFeatures(out1, out2.unflatten(0, (b, v)), out3.unflatten(0, (b, v)))
+
+
+def _residual(x: torch.Tensor, update: torch.Tensor) -> torch.Tensor:
+    """``x + update`` in the wider of the two dtypes: under autocast the layers give bfloat16 / float16
+    updates, and the residual stream stays float32 (rounding it at every layer loses the features).
+
+    ``update`` is a fresh layer output that its backward does not need, so an equal dtype adds in place.
+    """
+    return update.add_(x) if update.dtype == x.dtype else x + update
 
 
 def _upsample_add(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:

@@ -14,6 +14,7 @@ import torch
 from torch import nn
 
 from geomvs._checks import check_shapes
+from geomvs.precision import at_least_float32
 
 __all__ = ["sine_position_table", "PositionEncodingSine"]
 
@@ -99,4 +100,7 @@ class PositionEncodingSine(nn.Module):
             raise ValueError(
                 f"x: feature map {dims['H']}x{dims['W']} exceeds the positional table's max_shape {max_h}x{max_w}"
             )
+        # float16 / bfloat16 features (autocast) get the float32 table: the tokens start the transformer's
+        # float32 residual stream.
+        x = at_least_float32(x)
         return x + self.pe[:, : dims["H"], : dims["W"]].to(dtype=x.dtype)

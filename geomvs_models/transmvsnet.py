@@ -25,6 +25,7 @@ from geomvs._checks import check_shapes
 from geomvs.cameras import MultiViewCameras
 from geomvs.cost import correlation_volume
 from geomvs.hypotheses import cascade_hypotheses, resize_hypotheses, uniform_hypotheses, upsample_depth
+from geomvs.precision import autocast_disabled
 from geomvs.regression import max_probability, winner_take_all
 from geomvs_models.cost_regularization import CostRegNet, PixelwiseNet
 from geomvs_models.feature_net import FeatureNet
@@ -156,8 +157,12 @@ class DepthNet(nn.Module):
         cost = correlation_volume(
             features[:, 0], features[:, 1:], hypotheses, transforms, view_weights=view_weights, depth_chunk=depth_chunk
         )
-        logits = regularization(cost.volume[:, None])[:, 0]
-        prob_volume = torch.softmax(logits, dim=1)
+        # The regularisation and the softmax in float32 whatever the autocast: the volume's signal is the small
+        # difference between neighbouring hypotheses, which bfloat16's 8 bits round away, and bfloat16
+        # probabilities tie, which flips the winner (see geomvs.precision).
+        with autocast_disabled(cost.volume):
+            logits = regularization(cost.volume[:, None])[:, 0]
+            prob_volume = torch.softmax(logits, dim=1)
         depth = winner_take_all(prob_volume, hypotheses)
         confidence = max_probability(prob_volume.detach())
         return StageOutput(depth, confidence, prob_volume, hypotheses, logits, cost.view_weights)

@@ -80,3 +80,36 @@ def rig():
 def rng():
     """A seeded generator, so every test draws the same data whatever runs before it."""
     return torch.Generator().manual_seed(0)
+
+
+_AUTOCASTS = [
+    pytest.param(("cpu", torch.bfloat16), id="cpu-bf16"),
+    pytest.param(
+        ("cuda", torch.float16), id="cuda-fp16",
+        marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA"),
+    ),
+    pytest.param(
+        ("cuda", torch.bfloat16), id="cuda-bf16",
+        marks=pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA"),
+    ),
+]
+
+
+@pytest.fixture(params=_AUTOCASTS)
+def autocast(request) -> tuple[str, torch.dtype]:
+    """``(device, dtype)`` of a mixed-precision setting: bfloat16 on the CPU, float16 / bfloat16 on CUDA."""
+    return request.param
+
+
+@pytest.fixture
+def dtu_cameras():
+    """Factory ``dtu_cameras(views=3, height=512, width=640, device="cpu")``: float32 cameras of DTU's
+    magnitudes (about 600 mm away, focal 2.25 x width) at a size whose pixel coordinates bfloat16 cannot
+    hold (above 256 its spacing is 2 px and more)."""
+    from geomvs.synthetic import ring_cameras
+
+    def make(views: int = 3, height: int = 512, width: int = 640, *, device: str = "cpu") -> MultiViewCameras:
+        rig = ring_cameras(views, height=height, width=width, seed=0)
+        return MultiViewCameras(rig.intrinsics[None].float(), rig.extrinsics[None].float(), height, width).to(device)
+
+    return make

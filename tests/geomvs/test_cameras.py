@@ -406,3 +406,42 @@ def test_multiview_cameras_reject_bad_input(rig):
         MultiViewCameras(k, e, 0, 16)
     with pytest.raises(ValueError, match="proj_matrices"):
         MultiViewCameras.from_proj_matrices(torch.zeros(2, 3, 4, 4), 12, 16)
+
+
+# ------------------------------------------------------------------------------------- mixed precision
+
+
+def test_camera_products_under_autocast_are_the_float32_ones(dtu_cameras, autocast):
+    device, dtype = autocast
+    cams = dtu_cameras(device=device)
+    with torch.autocast(device, dtype=dtype):
+        transforms = cams.pixel_transforms()
+        projections = cams.projection_matrices()
+        relative = cams.src_from_ref()
+    assert transforms.dtype == projections.dtype == relative.dtype == torch.float32
+    assert torch.equal(transforms, cams.pixel_transforms())
+    assert torch.equal(projections, cams.projection_matrices())
+    assert torch.equal(relative, cams.src_from_ref())
+
+
+def test_reduced_precision_cameras_are_upcast(dtu_cameras):
+    cams = dtu_cameras()
+    half_k, half_e = cams.intrinsics.bfloat16(), cams.extrinsics.bfloat16()
+    out = pixel_transform(half_k[:, 0], half_e[:, 0], half_k[:, 1], half_e[:, 1])
+    assert out.dtype == torch.float32
+    assert torch.equal(out, pixel_transform(half_k[:, 0].float(), half_e[:, 0].float(), half_k[:, 1].float(), half_e[:, 1].float()))
+
+
+def test_project_unproject_under_autocast(dtu_cameras, autocast):
+    device, dtype = autocast
+    cams = dtu_cameras(device=device)
+    k, e = cams.intrinsics[:, 1], cams.extrinsics[:, 1]
+    pixels = torch.tensor([[[600.5, 480.25], [3.0, 500.0]]], device=device)
+    depth = torch.tensor([[612.3, 701.9]], device=device)
+    with torch.autocast(device, dtype=dtype):
+        points = unproject(pixels, depth, k, e)
+        back, z = project(points, k, e)
+    assert points.dtype == back.dtype == torch.float32
+    assert torch.equal(points, unproject(pixels, depth, k, e))
+    torch.testing.assert_close(back, pixels, rtol=0, atol=1e-3)
+    torch.testing.assert_close(z, depth, rtol=1e-6, atol=0)

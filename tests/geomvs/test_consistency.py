@@ -429,3 +429,34 @@ def test_bad_inputs_raise():
         filter_depth(*args, min_views=0)
     with pytest.raises(ValueError, match="thres_view"):
         dynamic_consistency(*args, thres_view=0)
+
+
+# ------------------------------------------------------------------------------------- mixed precision
+
+
+def test_consistency_under_autocast_is_the_float32_result():
+    # 512x640: bfloat16 camera products would move every reprojection by pixels
+    _, depths, intrinsics, extrinsics = _scene(3, 512, 640)
+    args = _split(depths, intrinsics, extrinsics, 0, [1, 2], dtype=torch.float32)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        trip = reproject_depth(*args)
+        filtered = filter_depth(*args, min_views=1)
+        dynamic = dynamic_consistency(*args, thres_view=1)
+    expected_trip = reproject_depth(*args)
+    expected = filter_depth(*args, min_views=1)
+    assert trip.reprojected_xy.dtype == filtered.depth.dtype == torch.float32
+    for name in Reprojection._fields:
+        assert torch.equal(getattr(trip, name), getattr(expected_trip, name)), name
+    assert torch.equal(filtered.mask, expected.mask) and filtered.mask.float().mean() > 0.5
+    assert torch.equal(filtered.depth, expected.depth)
+    assert torch.equal(dynamic.mask, dynamic_consistency(*args, thres_view=1).mask)
+
+
+def test_reduced_precision_depth_maps_are_upcast():
+    _, depths, intrinsics, extrinsics = _scene(3, 64, 80)
+    args = list(_split(depths, intrinsics, extrinsics, 0, [1, 2], dtype=torch.float32))
+    args[0], args[1] = args[0].bfloat16(), args[1].bfloat16()
+    got = filter_depth(*args, min_views=1)
+    assert got.depth.dtype == torch.float32
+    upcast = [a.float() for a in args]
+    assert torch.equal(got.mask, filter_depth(*upcast, min_views=1).mask)

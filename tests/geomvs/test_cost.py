@@ -273,3 +273,47 @@ def test_correlation_volume_peak_memory_stays_near_one_chunk(rig, rng):
     assert fused <= 2 * warped_chunk + 8 * similarity
     # ... where holding a full warped volume costs at least that volume (about 1.8 MB).
     assert unchunked >= warped_full and fused < 0.5 * unchunked
+
+
+# ------------------------------------------------------------------------------------- mixed precision
+
+
+def _dtu_scene(dtu_cameras, device, *, channels=8, num_depths=6, height=512, width=640):
+    cams = dtu_cameras(views=3, height=height, width=width, device=device)
+    gen = torch.Generator(device=device).manual_seed(0)
+    features = torch.randn(1, 3, channels, height, width, generator=gen, device=device)
+    hypotheses = 520.0 + 160.0 * torch.rand(1, num_depths, height, width, generator=gen, device=device)
+    return features, hypotheses, cams.pixel_transforms()[:, 1:]
+
+
+@pytest.mark.parametrize("weights", [None, "max", "callable"])
+def test_correlation_volume_under_autocast_is_the_float32_volume(dtu_cameras, autocast, weights):
+    # bfloat16 features as a model under autocast makes them; correlation, weights and the mean in float32
+    device, dtype = autocast
+    features, hypotheses, transforms = _dtu_scene(dtu_cameras, device)
+    features = features.to(dtype)
+    view_weights = _learned_like if weights == "callable" else weights
+    with torch.no_grad(), torch.autocast(device, dtype=dtype):
+        got = correlation_volume(features[:, 0], features[:, 1:], hypotheses, transforms,
+                                 view_weights=view_weights, depth_chunk=4)
+    with torch.no_grad():
+        expected = correlation_volume(features[:, 0].float(), features[:, 1:].float(), hypotheses, transforms,
+                                      view_weights=view_weights, depth_chunk=4)
+    assert got.volume.dtype == got.view_weights.dtype == torch.float32
+    assert torch.equal(got.volume, expected.volume)
+    assert torch.equal(got.view_weights, expected.view_weights)
+
+
+def test_costs_of_reduced_precision_inputs_are_float32(rng):
+    ref = torch.randn(1, 16, 5, 6, generator=rng).bfloat16()
+    warped = torch.randn(1, 16, 4, 5, 6, generator=rng).bfloat16()
+    sources = torch.randn(1, 2, 16, 4, 5, 6, generator=rng).bfloat16()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        results = {
+            "pairwise": (pairwise_correlation(ref, warped), pairwise_correlation(ref.float(), warped.float())),
+            "groupwise": (groupwise_correlation(ref, warped, 4), groupwise_correlation(ref.float(), warped.float(), 4)),
+            "variance": (variance_cost(ref, sources), variance_cost(ref.float(), sources.float())),
+        }
+    for name, (got, expected) in results.items():
+        assert got.dtype == torch.float32, name
+        assert torch.equal(got, expected), name

@@ -217,3 +217,31 @@ def test_resize_rejects_bad_shapes():
         resize_hypotheses(torch.ones(2, 3, 4), 4, 4)
     with pytest.raises(ValueError, match="depth"):
         upsample_depth(torch.ones(2, 1, 3, 4), 4, 4)
+
+
+# ------------------------------------------------------------------------------------- mixed precision
+
+
+def test_cascade_under_autocast_is_float32(autocast):
+    # a 512x640 DTU-like depth map: bfloat16 would put 700 mm on a 4 mm grid, coarser than the 1.3 mm spacing
+    device, dtype = autocast
+    gen = torch.Generator(device=device).manual_seed(0)
+    coarse = 450.0 + 400.0 * torch.rand(1, 128, 160, generator=gen, device=device)
+    with torch.autocast(device, dtype=dtype):
+        previous = upsample_depth(coarse, 512, 640)
+        hyp = cascade_hypotheses(previous, 8, 1.325)
+        resized = resize_hypotheses(hyp, 256, 320)
+        uniform = uniform_hypotheses(torch.tensor([425.0], device=device), torch.tensor([931.1], device=device),
+                                     48, height=4, width=5)
+    expected = cascade_hypotheses(upsample_depth(coarse, 512, 640), 8, 1.325)
+    assert hyp.dtype == resized.dtype == uniform.dtype == torch.float32
+    assert torch.equal(hyp, expected)
+    assert torch.equal(resized, resize_hypotheses(expected, 256, 320))
+
+
+def test_reduced_precision_depth_is_upcast():
+    depth = torch.full((1, 4, 5), 700.0).bfloat16()
+    hyp = cascade_hypotheses(depth, 8, 1.325)
+    assert hyp.dtype == torch.float32
+    assert torch.equal(hyp, cascade_hypotheses(depth.float(), 8, 1.325))
+    assert upsample_depth(depth, 8, 10).dtype == torch.float32

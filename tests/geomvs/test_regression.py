@@ -118,3 +118,31 @@ def test_regression_rejects_bad_shapes(rng):
     for fn in (max_probability, mvsnet_confidence, entropy):
         with pytest.raises(ValueError, match="prob_volume"):
             fn(prob[0])
+
+
+# ------------------------------------------------------------------------------------- mixed precision
+
+
+@pytest.mark.parametrize("fn", [winner_take_all, soft_argmin])
+def test_depth_regression_under_autocast_is_float32(fn, autocast):
+    # DTU magnitudes: 48 hypotheses 10.6 mm apart from 425 mm; bfloat16 holds 700 mm to 4 mm
+    device, dtype = autocast
+    gen = torch.Generator(device=device).manual_seed(0)
+    logits = 4 * torch.randn(2, 48, 64, 80, generator=gen, device=device)
+    hypotheses = (425.0 + 10.6 * torch.arange(48.0, device=device)).reshape(1, -1, 1, 1).expand(2, -1, 64, 80)
+    prob = torch.softmax(logits, dim=1)
+    with torch.autocast(device, dtype=dtype):
+        got = fn(prob, hypotheses)
+        from_reduced = fn(prob.to(dtype), hypotheses)
+    assert got.dtype == from_reduced.dtype == torch.float32
+    assert torch.equal(got, fn(prob, hypotheses))
+    assert torch.equal(from_reduced, fn(prob.to(dtype).float(), hypotheses))
+
+
+@pytest.mark.parametrize("fn", [max_probability, mvsnet_confidence, entropy])
+def test_confidences_of_reduced_precision_volumes_are_float32(fn, rng):
+    prob = torch.softmax(torch.randn(1, 8, 5, 6, generator=rng), dim=1).bfloat16()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        got = fn(prob)
+    assert got.dtype == torch.float32
+    assert torch.equal(got, fn(prob.float()))

@@ -6,6 +6,7 @@ from kornia.geometry.depth import DepthWarper
 from torch.autograd import gradcheck
 
 from geomvs.cameras import MultiViewCameras, pixel_transform
+from geomvs.hypotheses import uniform_hypotheses
 from geomvs.warping import Warped, sampling_grid, warp_features
 
 
@@ -279,3 +280,60 @@ def test_official_layout_cameras_warp_like_pixel_transform(rig, rng):
         warp_features(features, depths, back.pixel_transforms()[:, 1]).features,
         warp_features(features, depths, cams.pixel_transforms()[:, 1]).features,
     )
+
+
+# ------------------------------------------------------------------------------------- mixed precision
+
+
+def _grid_pixels(grid, height, width):
+    """align_corners=True grid coordinates back to source pixels."""
+    scale = torch.tensor([(width - 1) / 2, (height - 1) / 2], dtype=grid.dtype, device=grid.device)
+    return (grid + 1) * scale
+
+
+def test_sampling_grid_under_autocast_is_the_float32_one(dtu_cameras, autocast):
+    # 512x640 coordinates: bfloat16 holds them to 2-4 px, float16 to 0.25-0.5 px
+    device, dtype = autocast
+    cams = dtu_cameras(device=device)
+    hyp = uniform_hypotheses(
+        torch.tensor([450.0], device=device), torch.tensor([750.0], device=device), 4, height=512, width=640
+    )
+    with torch.autocast(device, dtype=dtype):
+        grid, valid = sampling_grid(hyp, cams.pixel_transforms()[:, 1], 512, 640)
+    assert grid.dtype == torch.float32
+    grid32, valid32 = sampling_grid(hyp, cams.pixel_transforms()[:, 1], 512, 640)
+    assert valid32.float().mean() > 0.5
+    error = (_grid_pixels(grid, 512, 640) - _grid_pixels(grid32, 512, 640)).norm(dim=-1)
+    assert error.max() <= 1e-3
+    assert torch.equal(valid, valid32)
+
+
+def test_identity_warp_under_autocast_reads_every_pixel(autocast):
+    device, dtype = autocast
+    features = torch.randn(1, 8, 512, 640, device=device).to(dtype)
+    depths = torch.full((1, 2, 512, 640), 700.0, device=device)
+    with torch.autocast(device, dtype=dtype):
+        warped = warp_features(features, depths, torch.eye(4, device=device)[None])
+    assert warped.features.dtype == dtype
+    assert bool(warped.valid.all())
+    # float32 normalised coordinates put pixel centres within ~1e-5 px of themselves; the reads then
+    # differ from the pixels by at most one rounding of the feature dtype
+    expected = features[:, :, None].expand(-1, -1, 2, -1, -1).float()
+    spacing = torch.finfo(dtype).eps * expected.abs().clamp_min(1)
+    assert bool(((warped.features.float() - expected).abs() <= spacing).all())
+
+
+@pytest.mark.parametrize("chunk", [None, 3])
+def test_reduced_precision_features_are_sampled_in_float32(dtu_cameras, autocast, chunk):
+    device, dtype = autocast
+    cams = dtu_cameras(device=device)
+    gen = torch.Generator(device=device).manual_seed(0)
+    features = torch.randn(1, 8, 512, 640, generator=gen, device=device).to(dtype)
+    hyp = 500.0 + 200.0 * torch.rand(1, 5, 512, 640, generator=gen, device=device)
+    transform = cams.pixel_transforms()[:, 2]
+    with torch.autocast(device, dtype=dtype):
+        warped = warp_features(features, hyp, transform, depth_chunk=chunk)
+    reference = warp_features(features.float(), hyp, transform)
+    assert warped.features.dtype == dtype
+    assert torch.equal(warped.features, reference.features.to(dtype))
+    assert torch.equal(warped.valid, reference.valid)

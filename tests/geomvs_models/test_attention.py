@@ -149,16 +149,25 @@ def test_linear_noncontiguous_inputs():
     torch.testing.assert_close(linear_attention(qt, k, vt), linear_attention(q, k, v), rtol=1e-14, atol=1e-14)
 
 
-@pytest.mark.parametrize("dtype,tol", [(torch.float16, 1e-2), (torch.bfloat16, 5e-2)])
-def test_linear_half_precision_large_source(dtype, tol):
-    # S = 80000 tokens of values near 1: unguarded float16 sums would reach ~1e5 > 65504
-    q, k, v = _qkv(1, 3, 80000, 1, 4, dtype=torch.float32)
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_linear_reduced_precision_inputs_are_computed_in_float32(dtype):
+    # S = 80000 tokens of values near 1: float16 sums would reach ~1e5 > 65504, bfloat16 ones lose 3 digits
+    q, k, v = (t.to(dtype) for t in _qkv(1, 3, 80000, 1, 4, dtype=torch.float32))
     v = v.abs() + 1.0
-    ref = linear_attention(q, k, v)
-    out = linear_attention(q.to(dtype), k.to(dtype), v.to(dtype))
-    assert out.dtype == dtype
-    assert bool(torch.isfinite(out).all())
-    torch.testing.assert_close(out.float(), ref, rtol=tol, atol=tol)
+    out = linear_attention(q, k, v)
+    assert out.dtype == torch.float32
+    torch.testing.assert_close(out, linear_attention(q.float(), k.float(), v.float()), rtol=0, atol=0)
+    ref = _naive_linear(q.double(), k.double(), v.double())
+    torch.testing.assert_close(out.double(), ref, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("fn", [linear_attention, linear_attention_einsum, linear_attention_dense])
+def test_linear_under_autocast_is_the_float32_result(fn):
+    q, k, v = _qkv(2, 300, 500, 4, 8, dtype=torch.float32)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = fn(q, k, v)
+    assert out.dtype == torch.float32
+    torch.testing.assert_close(out, fn(q, k, v), rtol=0, atol=0)
 
 
 def test_softmax_matches_naive_loop():

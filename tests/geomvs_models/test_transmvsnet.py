@@ -44,24 +44,47 @@ def test_state_dict_matches_official_keys_and_shapes():
     assert params == 1_148_924
 
 
+# The largest differences measured on 1 and 2 threads with torch 2.13.0 and 2.14.1 (CPU) were 2.8e-5,
+# 6.2e-5 and 1.2e-4 in probability; the bounds leave less than a factor 2 above them.
+PROB_BOUNDS = {1: 5e-5, 2: 1e-4, 3: 2e-4}
+
+
 @pytest.mark.parametrize("stage", [1, 2, 3])
 def test_stage_outputs_match_official(official_run, reference, stage):
     outputs = reference[3]
     got = official_run[f"stage{stage}"]
     hyp_ref = torch.from_numpy(outputs[f"stage{stage}_depth_values"])
     assert got["depth_values"].shape == hyp_ref.shape == (1, STAGE_DEPTHS[stage], *hyp_ref.shape[-2:])
-    # Where the per-pixel hypotheses agree (a WTA flip upstream moves them), the probabilities match.
-    agree = ((got["depth_values"] - hyp_ref).abs() < 1e-3).all(dim=1)
-    assert agree.float().mean() > 0.98
+    # every per-pixel hypothesis agrees (no winner-take-all flip upstream), so every probability compares
+    torch.testing.assert_close(got["depth_values"], hyp_ref, rtol=0, atol=1e-3)
     prob_ref = torch.from_numpy(outputs[f"stage{stage}_prob_volume"])
-    prob_err = (got["prob_volume"] - prob_ref).abs().amax(dim=1)[agree]
-    assert prob_err.max() < 1e-3
-    depth_ref = torch.from_numpy(outputs[f"stage{stage}_depth"])
-    exact = got["depth"] == depth_ref
-    assert exact.float().mean() >= 0.99
-    # Pixels that differ are fragile ones (a near tie in the official logits) or fed by one.
+    assert (got["prob_volume"] - prob_ref).abs().max() <= PROB_BOUNDS[stage]
+    assert torch.equal(got["depth"], torch.from_numpy(outputs[f"stage{stage}_depth"]))
     conf_ref = torch.from_numpy(outputs[f"stage{stage}_photometric_confidence"])
-    assert (got["photometric_confidence"] - conf_ref).abs()[agree].max() < 1e-3
+    assert (got["photometric_confidence"] - conf_ref).abs().max() <= PROB_BOUNDS[stage]
+
+
+def test_cost_volumes_match_official_similarity(reference):
+    """Each stage's view-aggregated correlation (CostRegNet's input) against the official one."""
+    imgs, proj, depth_values, outputs = reference
+    model = TransMVSNet()
+    model.load_state_dict(load_checkpoint(DATA / "checkpoint.ckpt"), strict=True)
+    model.eval()
+    volumes = []
+    hooks = [net.register_forward_hook(lambda module, args, out: volumes.append(args[0][:, 0]))
+             for net in model.cost_regularization]
+    with torch.no_grad():
+        out = model(imgs, proj, depth_values)
+    for hook in hooks:
+        hook.remove()
+    for stage, volume in enumerate(volumes, start=1):
+        expected = torch.from_numpy(outputs[f"stage{stage}_similarity"])
+        assert volume.shape == expected.shape
+        # measured: at most 4.2e-5 of the stage's largest similarity (1 and 2 threads, torch 2.13 / 2.14)
+        assert (volume - expected).abs().max() <= 1e-4 * expected.abs().max(), f"stage {stage}"
+    # the learned view weights, sigmoids in (0, 1): measured at most 7.3e-5 apart
+    weights_ref = torch.from_numpy(outputs["view_weights_stage1"])
+    assert (out["stage1"]["view_weights"] - weights_ref).abs().max() <= 2e-4
 
 
 def test_top_level_is_finest_stage(official_run):

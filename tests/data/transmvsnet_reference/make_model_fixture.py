@@ -27,8 +27,11 @@ def main() -> None:
     np.savez_compressed(HERE / "model_inputs.npz", imgs_uint8=images, **arrays)
     outputs = np.load(source / "outputs.npz")
     intermediates = np.load(source / "intermediates.npz")
-    gaps = {k: intermediates[k] for k in intermediates.files if k.endswith("logit_gap")}
-    np.savez_compressed(HERE / "model_outputs.npz", **{k: outputs[k] for k in outputs.files}, **gaps)
+    # The logit gaps, and each stage's aggregated similarity (CostRegNet's input) with the stage-1 view
+    # weights, for the cost-volume check.
+    kept = [k for k in intermediates.files if k.endswith(("logit_gap", "_similarity")) or k == "view_weights_stage1"]
+    extra = {k: intermediates[k] for k in kept}
+    np.savez_compressed(HERE / "model_outputs.npz", **{k: outputs[k] for k in outputs.files}, **extra)
     keys = json.loads((source / "state_dict_keys.json").read_text())
     (HERE / "state_dict_keys.json").write_text(json.dumps(keys, indent=0))
 
