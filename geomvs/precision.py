@@ -14,9 +14,10 @@ of hundreds of mm moves the warp by several pixels. So, for the whole project:
 * **the caller's reduced precision**: convolutions (2D, 3D and deformable), linear layers, batch norm and
   the features they produce. :func:`geomvs.warp_features` returns the warped features in the dtype of
   the source features (sampled in float32 from a float32 grid, then cast).
-* **in models** (``geomvs_models``, same rule): the linear-attention sums over tokens, LayerNorm and the
-  residual stream of the transformer, the probability volume's softmax, the deformable convolution's
-  sampling positions and bilinear weights, and the loss.
+* **in models** (``geomvs_models``, same rule, kept where bfloat16 was measured to lose the answer): the
+  images and the first feature block that reads them, the linear-attention sums over tokens, LayerNorm
+  and the residual stream of the transformer, the 3D regularisation of the cost volume and the
+  probability volume's softmax, the deformable convolution's sampling positions, and the loss.
 
 Use :func:`full_precision` on a function whose every floating result is geometry, and
 :func:`autocast_disabled` / :func:`at_least_float32` where only part of a function is.

@@ -14,6 +14,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from geomvs._checks import check_shapes
+from geomvs.precision import at_least_float32, autocast_disabled
 from geomvs_models.deform_conv import DeformConv2d
 
 __all__ = ["ConvBnReLU", "FeaturePyramid", "FeatureNet"]
@@ -112,8 +113,11 @@ class FeatureNet(nn.Module):
         height, width = images.shape[-2:]
         if height % 4 or width % 4:
             raise ValueError(f"images: expected H and W to be multiples of 4, got {(height, width)}")
-        # 1. Encoder at 1, 1/2 and 1/4 resolution.
-        conv0 = self.conv0(images)
+        # 1. Encoder at 1, 1/2 and 1/4 resolution. The images are measurements, read in float32 whatever the
+        # autocast: k / 255 does not fit bfloat16's 8 bits, and that rounding alone moves the finest features
+        # by 7 % (relative L2, shipped weights); the first block's output takes the caller's precision.
+        with autocast_disabled(images):
+            conv0 = self.conv0(at_least_float32(images))
         conv1 = self.conv1(conv0)
         conv2 = self.conv2(conv1)
         # 2. Top-down pathway (nearest x2 upsampling + lateral 1x1 convolutions); an ARF head per level.

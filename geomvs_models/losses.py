@@ -12,10 +12,12 @@ from typing import Sequence
 import torch
 
 from geomvs._checks import check_shapes
+from geomvs.precision import full_precision
 
 __all__ = ["focal_loss", "transmvsnet_loss"]
 
 
+@full_precision
 def focal_loss(
     prob_volume: torch.Tensor,
     hypotheses: torch.Tensor,
@@ -39,7 +41,7 @@ def focal_loss(
         eps: inside the log, as the official code.
 
     Returns:
-        A scalar tensor.
+        A scalar tensor, float32 or wider whatever the autocast.
     """
     check_shapes(
         {

@@ -92,3 +92,20 @@ def test_exceptions():
         net(torch.rand(1, 4, 16, 16))
     with pytest.raises(ValueError, match="multiples of 4"):
         net(torch.rand(1, 3, 18, 16))
+
+
+def test_images_are_read_in_float32_under_autocast():
+    # k / 255 does not fit bfloat16: the first block reads the images in float32, the rest takes bfloat16
+    torch.manual_seed(0)
+    net = FeatureNet().eval()
+    images = torch.randint(0, 256, (1, 3, 32, 48)).float() / 255
+    first = []
+    net.conv0.register_forward_hook(lambda module, args, out: first.append((args[0], out)))
+    with torch.no_grad():
+        net(images)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            out = net(images)
+    (image32, block32), (image16, block16) = first
+    assert image16.dtype == block16.dtype == torch.float32
+    assert torch.equal(image16, image32) and torch.equal(block16, block32)
+    assert out.stage3.dtype == torch.bfloat16  # the features after it are the caller's precision
