@@ -7,8 +7,10 @@ Conventions, declared once for the whole package:
 * Depth is the camera-frame z (not the ray length), in the cameras' units (mm for DTU).
 * Pixel centres are integer coordinates: pixel ``(u, v)`` (column, row) is the ray ``K^-1 [u, v, 1]``, as
   the MVSNet family assumes; bilinear sampling uses ``grid_sample(..., align_corners=True)``.
-* Subpackages: ``geomvs.io`` (PFM, cam.txt, pair.txt, view selection), ``geomvs.metrics``,
+* Subpackages: ``geomvs.io`` (PFM, cam.txt, pair.txt, view selection, atomic writes), ``geomvs.metrics``,
   ``geomvs.synthetic`` (procedural scenes with exact ground truth), ``geomvs.data`` (dataset loaders).
+* Precision: geometry is computed in float32 or wider whatever the caller's autocast; only features take
+  reduced precision (``geomvs.precision``). Input checks that models share: ``geomvs.checks``.
 * Tensors are batched and channels-first: images `(B, 3, H, W)`, features `(B, C, H, W)`, hypotheses
   `(B, D, H, W)`, volumes `(B, C, D, H, W)`; multi-view stacks `(B, V, ...)` with view 0 the reference.
 """
@@ -55,7 +57,7 @@ from geomvs.metrics import blendedmvs_metrics, depth_metrics, dtu_scores, fscore
 from geomvs.plane_sweep import PlaneSweepResult, plane_sweep_depth, zncc
 from geomvs.ply import write_ply
 from geomvs.regression import entropy, max_probability, mvsnet_confidence, soft_argmin, winner_take_all
-from geomvs.warping import Warped, sampling_grid, warp_features
+from geomvs.warping import WarpChunk, Warped, sampling_grid, warp_chunks, warp_features
 
 __version__ = "0.1.0"
 
@@ -106,7 +108,9 @@ __all__ = [
     "mvsnet_confidence",
     "soft_argmin",
     "winner_take_all",
+    "WarpChunk",
     "Warped",
     "sampling_grid",
+    "warp_chunks",
     "warp_features",
 ]

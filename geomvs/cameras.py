@@ -25,7 +25,7 @@ from kornia.geometry.camera import PinholeCamera
 from kornia.geometry.conversions import convert_points_to_homogeneous
 from kornia.geometry.linalg import transform_points
 
-from geomvs._checks import check_finite, check_shapes
+from geomvs.checks import check_finite, check_shapes
 from geomvs.precision import full_precision
 
 __all__ = [

@@ -46,7 +46,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     import json
 
     from geomvs.evaluate import evaluate_depth_folder, evaluate_point_cloud
-    from geomvs.io._atomic import atomic_write_bytes
+    from geomvs.io.atomic import atomic_write_bytes
 
     if not (args.pred or args.depth_est):
         raise SystemExit("geomvs evaluate: give --pred/--gt point clouds, --depth-est/--depth-gt folders, or both")

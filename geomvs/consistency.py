@@ -20,7 +20,7 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 
-from geomvs._checks import check_finite, check_shapes
+from geomvs.checks import check_finite, check_shapes
 from geomvs.cameras import pixel_transform, projection_matrix
 from geomvs.precision import full_precision
 

@@ -11,9 +11,9 @@ from typing import Callable, NamedTuple
 
 import torch
 
-from geomvs._checks import check_shapes
+from geomvs.checks import check_shapes
 from geomvs.precision import at_least_float32, autocast_disabled, full_precision
-from geomvs.warping import MIN_SOURCE_DEPTH, _warp_chunks
+from geomvs.warping import warp_chunks
 
 __all__ = [
     "pairwise_correlation",
@@ -212,11 +212,9 @@ def _view_similarity(
 ) -> torch.Tensor:
     """Pairwise correlation `(B, D, H, W)` of one source view, warped chunk by chunk."""
     batch, num_depths, height, width = hypotheses.shape
-    chunks = _warp_chunks(
-        src_features, hypotheses, src_pix_from_ref_pix, depth_chunk, MIN_SOURCE_DEPTH, with_valid=False
-    )
+    chunks = warp_chunks(src_features, hypotheses, src_pix_from_ref_pix, depth_chunk=depth_chunk, with_valid=False)
     if depth_chunk is None or depth_chunk >= num_depths:
-        return _correlate(ref_features, next(chunks)[2])
+        return _correlate(ref_features, next(chunks).features)
     similarity = None
     for start, stop, warped, _ in chunks:
         chunk = _correlate(ref_features, warped)
@@ -228,7 +226,7 @@ def _view_similarity(
 
 def _correlate(ref_features: torch.Tensor, warped: torch.Tensor) -> torch.Tensor:
     """:func:`pairwise_correlation` without the checks, autocast off; in place on ``warped`` when no gradient
-    needs it. ``ref_features`` is float32 or wider (``warped`` is, coming from ``_warp_chunks``)."""
+    needs it. ``ref_features`` is float32 or wider (``warped`` is, coming from :func:`~geomvs.warping.warp_chunks`)."""
     with autocast_disabled(warped):
         needs_grad = torch.is_grad_enabled() and (warped.requires_grad or ref_features.requires_grad)
         if needs_grad or warped.dtype != ref_features.dtype:

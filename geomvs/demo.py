@@ -27,7 +27,7 @@ from geomvs.cameras import MultiViewCameras, depth_to_points, project
 from geomvs.fusion import fuse_depth_maps
 from geomvs.ply import write_ply
 from geomvs.io import ViewPair, select_views, view_selection_scores, write_pair_txt, write_pfm
-from geomvs.io._atomic import atomic_write_bytes
+from geomvs.io.atomic import atomic_write_bytes
 from geomvs.metrics import depth_metrics, dtu_scores
 from geomvs.plane_sweep import plane_sweep_depth
 from geomvs.synthetic import random_scene, render, ring_cameras

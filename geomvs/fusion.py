@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from geomvs._checks import check_shapes
+from geomvs.checks import check_shapes
 from geomvs.cameras import unproject
 from geomvs.consistency import FilteredDepth, dynamic_consistency, filter_depth
 from geomvs.ply import write_ply

@@ -13,7 +13,7 @@ import math
 import torch
 import torch.nn.functional as F
 
-from geomvs._checks import check_depth_range, check_finite, check_shapes
+from geomvs.checks import check_depth_range, check_finite, check_shapes
 from geomvs.precision import full_precision
 
 __all__ = [

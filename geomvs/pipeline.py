@@ -28,7 +28,7 @@ from tqdm import tqdm
 from geomvs.cameras import MultiViewCameras
 from geomvs.fusion import FusedCloud, FusionView, fuse_views
 from geomvs.io import ViewPair, read_cam_txt, read_pair_txt, read_pfm, write_cam_txt, write_pair_txt, write_pfm
-from geomvs.io._atomic import atomic_write_bytes
+from geomvs.io.atomic import atomic_write_bytes
 from geomvs.plane_sweep import plane_sweep_depth
 from geomvs.ply import write_ply
 from geomvs.visualize import colorize, save_png

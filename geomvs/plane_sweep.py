@@ -16,7 +16,7 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 
-from geomvs._checks import check_shapes
+from geomvs.checks import check_shapes
 from geomvs.cameras import MultiViewCameras
 from geomvs.hypotheses import inverse_depth_hypotheses, uniform_hypotheses
 from geomvs.regression import max_probability, winner_take_all

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 import trimesh
 
-from geomvs.io._atomic import atomic_write_bytes
+from geomvs.io.atomic import atomic_write_bytes
 
 __all__ = ["write_ply"]
 

@@ -19,6 +19,10 @@ of hundreds of mm moves the warp by several pixels. So, for the whole project:
   and the residual stream of the transformer, the 3D regularisation of the cost volume and the
   probability volume's softmax, the deformable convolution's sampling positions, and the loss.
 
+float32 is enough for the camera products themselves: a float32 sampling grid is within 6e-4 px of the
+float64 one at 1152x1600 (DTU-like cameras), so nothing is promoted to float64 and float32 callers keep the
+official float32 arithmetic.
+
 Use :func:`full_precision` on a function whose every floating result is geometry, and
 :func:`autocast_disabled` / :func:`at_least_float32` where only part of a function is.
 """

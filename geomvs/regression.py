@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from geomvs._checks import check_shapes
+from geomvs.checks import check_shapes
 from geomvs.precision import full_precision
 
 __all__ = ["winner_take_all", "soft_argmin", "max_probability", "mvsnet_confidence", "entropy"]

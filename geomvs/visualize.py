@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from geomvs.cameras import project
-from geomvs.io._atomic import atomic_write_bytes
+from geomvs.io.atomic import atomic_write_bytes
 
 __all__ = ["colorize", "save_png", "depth_preview", "render_points"]
 

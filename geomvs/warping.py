@@ -17,11 +17,11 @@ from typing import Iterator, NamedTuple
 import torch
 import torch.nn.functional as F
 
-from geomvs._checks import check_shapes
+from geomvs.checks import check_shapes
 from geomvs.cameras import homogeneous_pixels
 from geomvs.precision import at_least_float32, autocast_disabled, full_precision
 
-__all__ = ["Warped", "sampling_grid", "warp_features"]
+__all__ = ["Warped", "WarpChunk", "sampling_grid", "warp_features", "warp_chunks"]
 
 # Source depths below this (behind or at the camera) read zero: the default of ``min_depth``.
 MIN_SOURCE_DEPTH = 1e-6
@@ -38,6 +38,22 @@ class Warped(NamedTuple):
 
     features: torch.Tensor
     valid: torch.Tensor
+
+
+class WarpChunk(NamedTuple):
+    """One chunk of hypotheses from :func:`warp_chunks`.
+
+    Attributes:
+        start: first hypothesis of the chunk.
+        stop: one past its last hypothesis.
+        features: shape `(B, C, stop - start, H, W)`: float32 or wider (the source features' dtype when wider).
+        valid: shape `(B, stop - start, H, W)` bool, or None when not asked for.
+    """
+
+    start: int
+    stop: int
+    features: torch.Tensor
+    valid: torch.Tensor | None
 
 
 @full_precision
@@ -141,17 +157,9 @@ def warp_features(
     >>> warp_features(feats, depths, torch.eye(4)[None]).features.shape
     torch.Size([1, 4, 3, 6, 8])
     """
-    dims = check_shapes(
-        {
-            "src_features": (src_features, "B C Hs Ws"),
-            "depths": (depths, "B D H W"),
-            "src_pix_from_ref_pix": (src_pix_from_ref_pix, "B 4 4"),
-        }
-    )
-    if depth_chunk is not None and depth_chunk < 1:
-        raise ValueError(f"depth_chunk: expected a positive chunk size or None, got {depth_chunk}")
-    batch, channels, num_depths, height, width = dims["B"], dims["C"], dims["D"], dims["H"], dims["W"]
-    chunks = _warp_chunks(src_features, depths, src_pix_from_ref_pix, depth_chunk, min_depth, with_valid=True)
+    chunks = warp_chunks(src_features, depths, src_pix_from_ref_pix, depth_chunk=depth_chunk, min_depth=min_depth)
+    batch, channels = src_features.shape[:2]
+    num_depths, height, width = depths.shape[1:]
     if depth_chunk is None or depth_chunk >= num_depths:
         _, _, features, valid = next(chunks)
         return Warped(features.to(src_features.dtype), valid)
@@ -163,6 +171,51 @@ def warp_features(
     return Warped(features, valid)
 
 
+def warp_chunks(
+    src_features: torch.Tensor,
+    depths: torch.Tensor,
+    src_pix_from_ref_pix: torch.Tensor,
+    *,
+    depth_chunk: int | None = None,
+    min_depth: float = MIN_SOURCE_DEPTH,
+    with_valid: bool = True,
+) -> Iterator[WarpChunk]:
+    """Warp source features onto the reference grid a chunk of hypotheses at a time, for fused costs.
+
+    A cost built chunk by chunk (e.g. :func:`geomvs.correlation_volume`) holds one chunk of warped features
+    at a time instead of the whole `(B, C, D, H, W)` volume. The pixel rays are rotated once for all chunks.
+    Grids and samples are computed in float32 or wider with autocast off (see :mod:`geomvs.precision`),
+    and the features are not cast back, so a cost reduced from them keeps that precision; autocast is
+    off only while a chunk is computed, not while the caller holds it. Concatenated over chunks, the
+    features are :func:`warp_features`' (before its cast to the source dtype).
+
+    Args:
+        src_features: shape `(B, C, Hs, Ws)`: source-view features.
+        depths: shape `(B, D, H, W)`: per-pixel reference depth hypotheses.
+        src_pix_from_ref_pix: shape `(B, 4, 4)`: see :func:`geomvs.cameras.pixel_transform`.
+        depth_chunk: hypotheses per chunk (None: all in one chunk).
+        min_depth: source depths below this read zero.
+        with_valid: also compute each chunk's validity mask.
+
+    Returns:
+        An iterator of :class:`WarpChunk`, in order of the hypotheses.
+
+    >>> chunks = warp_chunks(torch.rand(1, 4, 6, 8), torch.ones(1, 5, 6, 8), torch.eye(4)[None], depth_chunk=2)
+    >>> [(c.start, c.stop, tuple(c.features.shape)) for c in chunks]
+    [(0, 2, (1, 4, 2, 6, 8)), (2, 4, (1, 4, 2, 6, 8)), (4, 5, (1, 4, 1, 6, 8))]
+    """
+    check_shapes(
+        {
+            "src_features": (src_features, "B C Hs Ws"),
+            "depths": (depths, "B D H W"),
+            "src_pix_from_ref_pix": (src_pix_from_ref_pix, "B 4 4"),
+        }
+    )
+    if depth_chunk is not None and depth_chunk < 1:
+        raise ValueError(f"depth_chunk: expected a positive chunk size or None, got {depth_chunk}")
+    return _warp_chunks(src_features, depths, src_pix_from_ref_pix, depth_chunk, min_depth, with_valid=with_valid)
+
+
 def _warp_chunks(
     src_features: torch.Tensor,
     depths: torch.Tensor,
@@ -171,13 +224,8 @@ def _warp_chunks(
     min_depth: float,
     *,
     with_valid: bool,
-) -> Iterator[tuple[int, int, torch.Tensor, torch.Tensor | None]]:
-    """Yield ``(start, stop, features (B, C, stop - start, H, W), valid or None)`` per chunk of hypotheses.
-
-    Shapes are checked by the callers. The rays are rotated once for all chunks. Grids and samples are
-    computed with autocast off, in float32 or wider (the features are upcast, the result is not cast
-    back); autocast is off only while a chunk is computed, not while the caller holds it.
-    """
+) -> Iterator[WarpChunk]:
+    """:func:`warp_chunks` without the checks."""
     batch, channels = src_features.shape[:2]
     num_depths, height, width = depths.shape[1:]
     src_height, src_width = src_features.shape[2:]
@@ -199,4 +247,4 @@ def _warp_chunks(
             sampled = F.grid_sample(
                 src_features, grid.to(src_features.dtype), mode="bilinear", padding_mode="zeros", align_corners=True
             )
-        yield start, stop, sampled.view(batch, channels, stop - start, height, width), valid
+        yield WarpChunk(start, stop, sampled.view(batch, channels, stop - start, height, width), valid)

@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from geomvs._checks import check_shapes
+from geomvs.checks import check_shapes
 from geomvs.precision import full_precision
 
 __all__ = [

@@ -27,7 +27,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.autograd.function import once_differentiable
 
-from geomvs._checks import check_finite, check_shapes
+from geomvs.checks import check_finite, check_shapes
 
 __all__ = ["modulated_deform_conv2d", "DeformConv2d"]
 

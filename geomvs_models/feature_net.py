@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from geomvs._checks import check_shapes
+from geomvs.checks import check_shapes
 from geomvs.precision import at_least_float32, autocast_disabled
 from geomvs_models.deform_conv import DeformConv2d
 

@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from geomvs._checks import check_shapes
+from geomvs.checks import check_shapes
 from geomvs_models.attention import AttentionFn, AttentionLayer, linear_attention
 from geomvs_models.position_encoding import PositionEncodingSine
 

@@ -11,7 +11,7 @@ from typing import Sequence
 
 import torch
 
-from geomvs._checks import check_shapes
+from geomvs.checks import check_shapes
 from geomvs.precision import full_precision
 
 __all__ = ["focal_loss", "transmvsnet_loss"]

@@ -13,7 +13,7 @@ import math
 import torch
 from torch import nn
 
-from geomvs._checks import check_shapes
+from geomvs.checks import check_shapes
 from geomvs.precision import at_least_float32
 
 __all__ = ["sine_position_table", "PositionEncodingSine"]

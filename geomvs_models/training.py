@@ -40,7 +40,7 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, Sampler
 
 from geomvs.data import DTUTrainDataset
-from geomvs.io._atomic import atomic_write_bytes
+from geomvs.io.atomic import atomic_write_bytes
 
 __all__ = ["TrainConfig", "TrainResult", "train", "training_step", "validate", "learning_rate",
            "save_checkpoint_atomic", "loss_curve_image"]

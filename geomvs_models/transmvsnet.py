@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from geomvs._checks import check_shapes
+from geomvs.checks import check_shapes
 from geomvs.cameras import MultiViewCameras
 from geomvs.cost import correlation_volume
 from geomvs.hypotheses import cascade_hypotheses, resize_hypotheses, uniform_hypotheses, upsample_depth

@@ -47,7 +47,7 @@ from PIL import Image, UnidentifiedImageError
 
 from geomvs.cameras import crop_intrinsics
 from geomvs.io import camera_centers, select_views, view_selection_scores, write_cam_txt, write_pair_txt
-from geomvs.io._atomic import atomic_write_bytes
+from geomvs.io.atomic import atomic_write_bytes
 
 __all__ = [
     "ColmapCamera",

@@ -46,7 +46,7 @@ import torch
 from geomvs.cameras import crop_intrinsics, depth_to_points, scale_intrinsics
 from geomvs.data.dtu import dtu_crop_offsets
 from geomvs.io import camera_centers, select_views, view_selection_scores, write_cam_txt, write_pair_txt, write_pfm
-from geomvs.io._atomic import atomic_write_bytes
+from geomvs.io.atomic import atomic_write_bytes
 from geomvs.ply import write_ply
 from geomvs.synthetic import Plane, Scene, random_scene, render, ring_cameras
 

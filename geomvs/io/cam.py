@@ -29,8 +29,8 @@ from typing import NamedTuple, Sequence
 import numpy as np
 import torch
 
-from geomvs._checks import check_finite, check_shapes
-from geomvs.io._atomic import atomic_write_bytes
+from geomvs.checks import check_finite, check_shapes
+from geomvs.io.atomic import atomic_write_bytes
 
 __all__ = ["MVSCamera", "read_cam_txt", "write_cam_txt"]
 

@@ -16,7 +16,7 @@ import operator
 import os
 from typing import NamedTuple, Sequence
 
-from geomvs.io._atomic import atomic_write_bytes
+from geomvs.io.atomic import atomic_write_bytes
 
 __all__ = ["ViewPair", "read_pair_txt", "write_pair_txt"]
 

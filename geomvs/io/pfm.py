@@ -19,7 +19,7 @@ from typing import BinaryIO, NamedTuple
 import numpy as np
 import torch
 
-from geomvs.io._atomic import atomic_write_bytes
+from geomvs.io.atomic import atomic_write_bytes
 
 __all__ = ["PFMImage", "read_pfm", "read_pfm_with_scale", "write_pfm"]
 

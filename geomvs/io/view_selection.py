@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from geomvs import cameras
-from geomvs._checks import check_finite, check_shapes
+from geomvs.checks import check_finite, check_shapes
 from geomvs.io.pair import ViewPair
 
 __all__ = ["camera_centers", "view_selection_scores", "select_views"]

@@ -15,7 +15,7 @@ from typing import NamedTuple, Sequence
 
 import torch
 
-from geomvs._checks import check_finite, check_shapes
+from geomvs.checks import check_finite, check_shapes
 
 __all__ = [
     "DepthMetrics",

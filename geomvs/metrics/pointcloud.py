@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from geomvs._checks import check_finite, check_shapes
+from geomvs.checks import check_finite, check_shapes
 
 __all__ = [
     "ObservationMask",

@@ -16,7 +16,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from .._checks import check_finite, check_shapes
+from geomvs.checks import check_finite, check_shapes
 from .scene import Scene
 
 __all__ = ["Rendering", "pixel_rays", "render", "depth_range"]

@@ -17,7 +17,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from .._checks import check_shapes
+from geomvs.checks import check_shapes
 from .textures import Texture, constant_texture
 
 __all__ = ["T_MIN", "Primitive", "Plane", "Sphere", "Box", "Lighting", "Scene"]

@@ -3,7 +3,7 @@ import re
 import pytest
 import torch
 
-from geomvs._checks import check_depth_range, check_finite, check_shapes
+from geomvs.checks import check_depth_range, check_finite, check_shapes
 
 
 def test_check_shapes_binds_names_across_arguments():

@@ -7,7 +7,7 @@ from torch.autograd import gradcheck
 
 from geomvs.cameras import MultiViewCameras, pixel_transform
 from geomvs.hypotheses import uniform_hypotheses
-from geomvs.warping import Warped, sampling_grid, warp_features
+from geomvs.warping import WarpChunk, Warped, sampling_grid, warp_chunks, warp_features
 
 
 def _naive(features, depths, transform, min_depth=1e-6):
@@ -337,3 +337,34 @@ def test_reduced_precision_features_are_sampled_in_float32(dtu_cameras, autocast
     assert warped.features.dtype == dtype
     assert torch.equal(warped.features, reference.features.to(dtype))
     assert torch.equal(warped.valid, reference.valid)
+
+
+# ------------------------------------------------------------------------------------- chunked warp
+
+
+@pytest.mark.parametrize("chunk", [None, 1, 2, 3])
+def test_warp_chunks_concatenate_to_the_warp(rig, rng, dtype, chunk):
+    features, depths, transform = _random_case(rig, rng, num_depths=3)
+    features, depths, transform = features.to(dtype), depths.to(dtype), transform.to(dtype)
+    whole = warp_features(features, depths, transform)
+    chunks = list(warp_chunks(features, depths, transform, depth_chunk=chunk))
+    assert all(isinstance(c, WarpChunk) for c in chunks)
+    assert [c.start for c in chunks] == list(range(0, 3, chunk or 3))
+    assert torch.equal(torch.cat([c.features for c in chunks], dim=2), whole.features)
+    assert torch.equal(torch.cat([c.valid for c in chunks], dim=1), whole.valid)
+    # against the per-pixel reference as well
+    expected, expected_valid = _naive(features.double(), depths.double(), transform.double())
+    torch.testing.assert_close(torch.cat([c.features for c in chunks], dim=2).double(), expected,
+                               rtol=1e-5, atol=1e-5)
+
+
+def test_warp_chunks_without_valid_and_bad_input(rig, rng):
+    features, depths, transform = _random_case(rig, rng)
+    assert all(c.valid is None for c in warp_chunks(features, depths, transform, depth_chunk=2, with_valid=False))
+    with pytest.raises(ValueError, match="depth_chunk"):
+        warp_chunks(features, depths, transform, depth_chunk=0)
+    with pytest.raises(ValueError, match="src_pix_from_ref_pix"):
+        warp_chunks(features, depths, transform[:, :3])
+    # bfloat16 features are sampled in float32 and stay float32 for the cost built from them
+    chunk = next(warp_chunks(features.float().bfloat16(), depths.float(), transform.float()))
+    assert chunk.features.dtype == torch.float32

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from geomvs.io import PFMImage, read_pfm, read_pfm_with_scale, write_pfm
-from geomvs.io import _atomic
+from geomvs.io import atomic
 
 
 def _image(shape, seed=0):
@@ -203,7 +203,7 @@ def test_write_is_atomic(tmp_path, monkeypatch):
     def fail(*args):
         raise OSError("disk full")
 
-    monkeypatch.setattr(_atomic.os, "fsync", fail)
+    monkeypatch.setattr(atomic.os, "fsync", fail)
     with pytest.raises(OSError, match="disk full"):
         write_pfm(path, _image((5, 5), seed=3))
     assert path.read_bytes() == before

@@ -1,4 +1,4 @@
-"""Input validation shared by the public entry points of geomvs.
+"""Input validation for the public entry points of geomvs and of models built on it (a public contract).
 
 One helper binds named dimensions across several arguments, so a mismatch between, say, the
 batch size of the features and of the cameras is reported with both shapes.

@@ -1,4 +1,4 @@
-"""Atomic file writes: a reader never sees a half-written file.
+"""Atomic file writes: a reader never sees a half-written file (a public contract: models and tools use it).
 
 The content goes to a temporary file in the destination's folder (same file system, so the
 final ``os.replace`` is a single atomic rename), is flushed to disk, and only then replaces the
