@@ -215,12 +215,11 @@ def _view_similarity(
     chunks = warp_chunks(src_features, hypotheses, src_pix_from_ref_pix, depth_chunk=depth_chunk, with_valid=False)
     if depth_chunk is None or depth_chunk >= num_depths:
         return _correlate(ref_features, next(chunks).features)
-    similarity = None
+    # ref_features is float32 or wider already; promoting with the source dtype gives the chunks' dtype
+    dtype = torch.promote_types(ref_features.dtype, src_features.dtype)
+    similarity = ref_features.new_empty(batch, num_depths, height, width, dtype=dtype)
     for start, stop, warped, _ in chunks:
-        chunk = _correlate(ref_features, warped)
-        if similarity is None:
-            similarity = chunk.new_empty(batch, num_depths, height, width)
-        similarity[:, start:stop] = chunk
+        similarity[:, start:stop] = _correlate(ref_features, warped)
     return similarity
 
 

@@ -58,7 +58,7 @@ def at_least_float32(tensor: torch.Tensor) -> torch.Tensor:
     >>> at_least_float32(torch.zeros(1, dtype=torch.float16)).dtype
     torch.float32
     """
-    return tensor.float() if tensor.dtype in REDUCED_DTYPES else tensor
+    return tensor.float() if is_reduced(tensor) else tensor
 
 
 @contextmanager
