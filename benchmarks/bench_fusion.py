@@ -192,7 +192,7 @@ def bench_dynamic(num_views: int, height: int, width: int, repeats: int, workdir
             min_views=3,
             progress=False,
         )
-        write_ply(workdir / "geomvs.ply", cloud.points, cloud.colors)
+        write_ply(workdir / "geomvs.io.ply", cloud.points, cloud.colors)
         counts["geomvs"] = counts["geomvs_1_thread"] = len(cloud.points)
 
     def official():
@@ -207,7 +207,7 @@ def bench_dynamic(num_views: int, height: int, width: int, repeats: int, workdir
             torch.set_num_threads(threads)
 
     timings = measure_interleaved({"geomvs": ours, "geomvs_1_thread": ours_one_thread, "numpy_official": official}, repeats)
-    ours_points = np.asarray(read_ply_points(workdir / "geomvs.ply"))
+    ours_points = np.asarray(read_ply_points(workdir / "geomvs.io.ply"))
     theirs = np.fromfile(
         workdir / "official.ply",
         offset=len(_header(workdir / "official.ply")),

@@ -7,8 +7,12 @@ Conventions, declared once for the whole package:
 * Depth is the camera-frame z (not the ray length), in the cameras' units (mm for DTU).
 * Pixel centres are integer coordinates: pixel ``(u, v)`` (column, row) is the ray ``K^-1 [u, v, 1]``, as
   the MVSNet family assumes; bilinear sampling uses ``grid_sample(..., align_corners=True)``.
-* Subpackages: ``geomvs.io`` (PFM, cam.txt, pair.txt, view selection, atomic writes), ``geomvs.metrics``,
-  ``geomvs.synthetic`` (procedural scenes with exact ground truth), ``geomvs.data`` (dataset loaders).
+* Subpackages: ``geomvs.io`` (file formats: PFM, cam.txt, pair.txt, PLY, atomic writes), ``geomvs.metrics``,
+  ``geomvs.synthetic`` (procedural scenes with exact ground truth), ``geomvs.data`` (dataset loaders) and
+  ``geomvs.apps`` (the command line, demo, pipeline, evaluation and pictures, built on the ops; never imported
+  by them). ``ARCHITECTURE.md`` maps the layout.
+* Core dependencies are torch, kornia and numpy; file formats, metrics and synthetic scenes import their
+  extras (``geomvs[io]``, ``[eval]``, ``[synthetic]``) when used.
 * Precision: geometry is computed in float32 or wider whatever the caller's autocast; only features take
   reduced precision (``geomvs.precision``). Input checks that models share: ``geomvs.checks``.
 * Tensors are batched and channels-first: images `(B, 3, H, W)`, features `(B, C, H, W)`, hypotheses
@@ -55,8 +59,9 @@ from geomvs.hypotheses import (
 )
 from geomvs.metrics import blendedmvs_metrics, depth_metrics, dtu_scores, fscore
 from geomvs.plane_sweep import PlaneSweepResult, plane_sweep_depth, zncc
-from geomvs.ply import write_ply
+from geomvs.io.ply import write_ply
 from geomvs.regression import entropy, max_probability, mvsnet_confidence, soft_argmin, winner_take_all
+from geomvs.view_selection import select_views, view_selection_scores
 from geomvs.warping import WarpChunk, Warped, sampling_grid, warp_chunks, warp_features
 
 __version__ = "0.1.0"
@@ -108,6 +113,8 @@ __all__ = [
     "mvsnet_confidence",
     "soft_argmin",
     "winner_take_all",
+    "select_views",
+    "view_selection_scores",
     "WarpChunk",
     "Warped",
     "sampling_grid",

@@ -422,12 +422,12 @@ def dynamic_consistency(
     src_intrinsics: torch.Tensor,
     src_extrinsics: torch.Tensor,
     *,
-    thres_view: int = 3,
+    min_views: int = 3,
 ) -> FilteredDepth:
     """TransMVSNet's dynamic consistency check (from D2HC-RMVSNet / AA-RMVSNet).
 
     Level ``i`` (2 to 10) passes a source view when the round trip is valid, ``dist < i / 4`` px and
-    ``|d' - d| / d < i / 1300``. With ``S`` source views a pixel is kept when at least ``thres_view``
+    ``|d' - d| / d < i / 1300``. With ``S`` source views a pixel is kept when at least ``min_views``
     views pass level 10, or when, for some ``i`` in ``2 .. min(S, 10)``, at least ``i`` views pass
     level ``i``. Its depth (and point) is the mean over the reference and the views passing level 10.
     The official script stops at ``i = S`` too and would fail for ``S > 10``; here levels stop at 10.
@@ -442,16 +442,16 @@ def dynamic_consistency(
         ref_extrinsics: shape `(B, 4, 4)`.
         src_intrinsics: shape `(B, S, 3, 3)`.
         src_extrinsics: shape `(B, S, 4, 4)`.
-        thres_view: views passing level 10 that suffice on their own (official default 3).
+        min_views: views passing level 10 that suffice on their own (the official ``--thres_view``, default 3).
 
     Returns:
         :class:`FilteredDepth`, ``num_consistent`` counting the views that pass level 10.
 
     Raises:
-        ValueError: if ``thres_view < 1``, or on bad inputs.
+        ValueError: if ``min_views < 1``, or on bad inputs.
     """
-    if int(thres_view) < 1:
-        raise ValueError(f"thres_view: expected at least 1, got {thres_view}")
+    if int(min_views) < 1:
+        raise ValueError(f"min_views: expected at least 1, got {min_views}")
     dims = _check_inputs(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics)
     trip = _round_trip(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics)
     batch, views, height, width = dims["B"], dims["S"], dims["H"], dims["W"]
@@ -473,7 +473,7 @@ def dynamic_consistency(
         if DYNAMIC_LEVELS[0] <= j + 1 <= min(views, top):
             keep |= at_most >= j + 1
     count = at_most  # views passing level 10
-    keep |= count >= int(thres_view)
+    keep |= count >= int(min_views)
     mean_depth, points = _averaged(trip, code < top, count, ref_depth, ref_intrinsics, ref_extrinsics)
     return FilteredDepth(
         keep.reshape(batch, height, width), mean_depth, points, count.to(torch.int64).reshape(batch, height, width)

@@ -19,12 +19,12 @@ from typing import Callable, Iterator, Literal, NamedTuple, Sequence
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
+from geomvs._optional import progress_bar
 from geomvs.checks import check_shapes
 from geomvs.cameras import unproject
 from geomvs.consistency import FilteredDepth, dynamic_consistency, filter_depth
-from geomvs.ply import write_ply
+from geomvs.io.ply import write_ply
 from geomvs.precision import at_least_float32
 
 __all__ = [
@@ -159,7 +159,7 @@ def _fuse_one(
             *args, min_views=min_views, pixel_threshold=pixel_threshold, depth_threshold=depth_threshold
         )
     else:
-        result = dynamic_consistency(*args, thres_view=min_views)
+        result = dynamic_consistency(*args, min_views=min_views)
     mask = result.mask[0]
     if ref.confidence is not None and conf_threshold is not None:
         mask = mask & (ref.confidence > conf_threshold)
@@ -203,7 +203,7 @@ def iter_fused_views(
         method: ``"geometric"`` (:func:`geomvs.consistency.filter_depth`) or ``"dynamic"``
             (:func:`geomvs.consistency.dynamic_consistency`).
         conf_threshold: photometric mask ``confidence > conf_threshold``; ``None`` disables it.
-        min_views: agreeing source views needed (``thres_view`` for the dynamic check); ``None`` takes
+        min_views: agreeing source views needed (the official ``--thres_view`` of the dynamic check); ``None`` takes
             the official TransMVSNet default, 5 for ``"geometric"``, 3 for ``"dynamic"``.
         pixel_threshold: reprojection bound in pixels (geometric only).
         depth_threshold: relative depth bound (geometric only).
@@ -231,7 +231,7 @@ def iter_fused_views(
         raise ValueError(f"min_views: {min_views} agreeing source views can never be met, the views have at most "
                          f"{most} sources; pass min_views <= {most} or pairs with more sources")
     held: dict[int, FusionView] = {}
-    for ref_id, src_ids in tqdm(entries, desc="fusing", unit="view", disable=not progress):
+    for ref_id, src_ids in progress_bar(entries, desc="fusing", unit="view", disable=not progress):
         needed = [ref_id, *src_ids]
         held = {view_id: held[view_id] for view_id in needed if view_id in held}
         for view_id in needed:

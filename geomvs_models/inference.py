@@ -1,4 +1,4 @@
-"""TransMVSNet as a depth estimator: for :func:`geomvs.pipeline.predict_dataset` and for ``geomvs demo``.
+"""TransMVSNet as a depth estimator (:class:`geomvs.apps.estimators.Estimator`), for ``geomvs predict`` and ``geomvs demo``.
 
 Without a checkpoint both load the model shipped with this package (:func:`shipped_checkpoint`), trained
 here on procedural scenes; it is not the published DTU model (see ``geomvs_models/weights/MODEL_CARD.md``).
@@ -11,13 +11,13 @@ from pathlib import Path
 
 import torch
 
+from geomvs.apps.estimators import DepthEstimate, Estimator
 from geomvs.cameras import MultiViewCameras
-from geomvs.pipeline import DepthEstimator
 from geomvs_models.checkpoint import read_checkpoint
 from geomvs_models.transmvsnet import TransMVSNet, TransMVSNetConfig
 
 __all__ = ["SHIPPED_CHECKPOINT", "shipped_checkpoint", "load_transmvsnet", "transmvsnet_estimator",
-           "transmvsnet_method"]
+           "add_transmvsnet_arguments"]
 
 _log = logging.getLogger(__name__)
 
@@ -68,35 +68,69 @@ def load_transmvsnet(checkpoint: str | Path | None = None, *, device: str | torc
     return model.to(device).eval()
 
 
-def transmvsnet_estimator(checkpoint: str | Path | None = None, *, device: str | torch.device = "cpu",
-                          **options) -> DepthEstimator:
-    """TransMVSNet (:func:`load_transmvsnet`) as a :data:`~geomvs.pipeline.DepthEstimator`.
+def transmvsnet_estimator(
+    checkpoint: str | Path | None = None,
+    *,
+    device: str | torch.device = "cpu",
+    depth_chunk: int | None = None,
+    stage_depths: tuple[int, ...] | None = None,
+    interval_ratios: tuple[float, ...] | None = None,
+) -> Estimator:
+    """TransMVSNet (:func:`load_transmvsnet`) as a :class:`geomvs.apps.estimators.Estimator`.
 
-    The returned callable takes a batched official-layout sample and returns the finest stage's
-    ``(depth, photometric_confidence)``, each `(B, H, W)`, on ``device``. ``options``: the keyword
-    options of :func:`load_transmvsnet` (``depth_chunk``, ``num_depths``, ``interval_ratios``).
+    The estimator maps ``(images (B, V, 3, H, W), cameras, depth_min (B,), depth_max (B,))`` to the finest
+    stage's ``DepthEstimate(depth, confidence)``, each `(B, H, W)` on ``device``, through
+    :meth:`TransMVSNet.estimate`: stage cameras are the full-resolution ones scaled by 1/4, 1/2, 1, and the
+    base interval is ``(depth_max - depth_min) / base_depths`` (192), which is exactly what the official call
+    computes from a loader's 192 ``depth_values`` and its per-stage ``proj_matrices``.
+
+    Args:
+        checkpoint: weights (None: the shipped ones).
+        device: where the model runs.
+        depth_chunk: hypotheses warped at a time per cost volume (None: all); the same depth.
+        stage_depths: hypotheses per stage (None: the checkpoint's; officially 48, 32, 8).
+        interval_ratios: each stage's hypothesis spacing in base intervals (None: the checkpoint's).
+
+    Raises:
+        ValueError: options that :class:`TransMVSNetConfig` refuses, named (before any file is read).
     """
-    model = load_transmvsnet(checkpoint, device=device, **options)
+    search = {"depth_chunk": depth_chunk, "num_depths": stage_depths, "interval_ratios": interval_ratios}
+    search = {name: tuple(value) if isinstance(value, (list, tuple)) else value
+              for name, value in search.items() if value is not None}
+    _check_search(search)
+    model = load_transmvsnet(checkpoint, device=device, **search)
 
-    def estimate(batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
-        proj = {key: value.to(device) for key, value in batch["proj_matrices"].items()}
-        out = model(batch["imgs"].to(device), proj, batch["depth_values"].to(device))
-        return out["depth"], out["photometric_confidence"]
-
-    return estimate
-
-
-def transmvsnet_method(checkpoint: str | Path | None = None, *, device: str | torch.device = "cpu", **options):
-    """TransMVSNet (:func:`load_transmvsnet`) as a :data:`geomvs.demo.DemoMethod`.
-
-    The callable maps ``(images (1, V, 3, H, W), cameras, depth_min (1,), depth_max (1,))`` to the finest
-    stage's ``(depth, confidence)``, each `(1, H, W)`, through :meth:`TransMVSNet.estimate`. ``options``: as
-    for :func:`transmvsnet_estimator`.
-    """
-    model = load_transmvsnet(checkpoint, device=device, **options)
-
-    def estimate(images: torch.Tensor, cameras: MultiViewCameras, depth_min: torch.Tensor, depth_max: torch.Tensor):
+    def estimate(images: torch.Tensor, cameras: MultiViewCameras, depth_min: torch.Tensor,
+                 depth_max: torch.Tensor) -> DepthEstimate:
         out = model.estimate(images.to(device), cameras.to(device), depth_min.to(device), depth_max.to(device))
-        return out.depth, out.confidence
+        return DepthEstimate(out.depth, out.confidence)
 
     return estimate
+
+
+_FLAG_OF = {"depth_chunk": "--depth-chunk", "num_depths": "--stage-depths", "interval_ratios": "--interval-ratios"}
+
+
+def _check_search(search: dict) -> None:
+    """The search options alone, so that only their own errors are blamed on them (named as flag and option)."""
+    if search.get("depth_chunk") is not None and search["depth_chunk"] < 1:
+        raise ValueError(f"--depth-chunk (depth_chunk): expected a positive integer, got {search['depth_chunk']}")
+    stage_options = {name: value for name, value in search.items() if name != "depth_chunk"}
+    try:
+        TransMVSNetConfig(**stage_options)
+    except ValueError as error:
+        names = " / ".join(_FLAG_OF[name] for name in stage_options)
+        raise ValueError(f"{names}: {error}") from error
+
+
+def add_transmvsnet_arguments(parser) -> None:
+    """The flags of :func:`transmvsnet_estimator` (each ``dest`` is its option's name)."""
+    parser.add_argument("--checkpoint", help="TransMVSNet weights (default: the shipped ones, trained on synthetic "
+                        "scenes)")
+    parser.add_argument("--depth-chunk", type=int, help="hypotheses warped at a time per cost volume; bounds the "
+                        "cost volume's memory, same depth (default: all at once)")
+    parser.add_argument("--stage-depths", type=int, nargs=3, metavar="D",
+                        help="hypotheses per stage, coarse to fine (default: the checkpoint's, officially 48 32 8)")
+    parser.add_argument("--interval-ratios", type=float, nargs=3, metavar="R",
+                        help="each stage's hypothesis spacing in base intervals (default: the checkpoint's, "
+                        "officially 4 1 0.5)")

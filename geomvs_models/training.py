@@ -492,7 +492,7 @@ def _device(config: TrainConfig, world: int) -> torch.device:
 def _train(config: TrainConfig, resume: bool, device: torch.device) -> TrainResult:
     from tqdm.auto import tqdm
 
-    from geomvs.visualize import save_png
+    from geomvs.apps.visualize import save_png
     from geomvs_models.transmvsnet import TransMVSNet
 
     world = _world()

@@ -43,11 +43,15 @@ from typing import Iterator, NamedTuple
 
 import numpy as np
 import torch
-from PIL import Image, UnidentifiedImageError
 
-from geomvs.cameras import crop_intrinsics
-from geomvs.io import camera_centers, select_views, view_selection_scores, write_cam_txt, write_pair_txt
+from geomvs._optional import require
+from geomvs.cameras import camera_centers, crop_intrinsics
+from geomvs.io import write_cam_txt, write_pair_txt
+from geomvs.view_selection import select_views, view_selection_scores
 from geomvs.io.atomic import atomic_write_bytes
+
+_pil = require("PIL.Image", extra="io", purpose="reading the image sizes of COLMAP models")
+Image, UnidentifiedImageError = _pil, _pil.UnidentifiedImageError
 
 __all__ = [
     "ColmapCamera",
@@ -299,7 +303,7 @@ def colmap_to_mvsnet(
     by_point = np.argsort(points.track_point, kind="stable")
     counts = np.bincount(points.track_point, minlength=len(points.xyz))
     visibility = np.split(track_view[by_point], np.cumsum(counts)[:-1]) if len(points.xyz) else []
-    scores = view_selection_scores(points.xyz, visibility, camera_centers(extrinsics))
+    scores = view_selection_scores(points.xyz, visibility, camera_centers(torch.as_tensor(extrinsics)))
     pairs = select_views(scores, num_src=num_src)
 
     by_view = np.argsort(track_view, kind="stable")

@@ -28,12 +28,14 @@ import os
 from pathlib import Path
 from typing import Sequence
 
-import imageio.v3 as iio
 import numpy as np
 import torch
 import torch.nn.functional as F
 
+from geomvs._optional import require
 from geomvs.cameras import scale_intrinsics
+
+iio = require("imageio.v3", extra="io", purpose="reading the images of MVS data sets")
 
 __all__ = [
     "STAGES",

@@ -77,7 +77,7 @@ class MVSNetFolderDataset(Dataset):
     Attributes:
         metas: one ``(scan, ref_view, src_views)`` per sample, the sources it uses.
         pairs: each scan's whole ``pair.txt`` as :class:`~geomvs.io.ViewPair` entries (all its sources,
-            not only the ``nviews - 1`` a sample uses; :func:`geomvs.pipeline.predict_dataset` writes
+            not only the ``nviews - 1`` a sample uses; :func:`geomvs.apps.pipeline.predict_dataset` writes
             them for the fusion, which the official code runs on the data set's ``pair.txt``).
 
     Raises:

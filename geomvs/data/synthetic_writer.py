@@ -26,7 +26,7 @@ Output (``root``)::
 
 Testing images are JPEG (quality 95) because the official DTU testing loader reads only
 ``.jpg``; the training images are PNG, as DTU's. Pairs come from MVSNet's view-selection score
-(:mod:`geomvs.io.view_selection`) on sparse surface points, seen where the rendered depth maps
+(:mod:`geomvs.view_selection`) on sparse surface points, seen where the rendered depth maps
 agree with their depth.
 """
 
@@ -37,18 +37,21 @@ import os
 from pathlib import Path
 from typing import NamedTuple, Sequence
 
-import imageio.v3 as iio
 import numpy as np
-import scipy.io
-import scipy.ndimage
 import torch
 
-from geomvs.cameras import crop_intrinsics, depth_to_points, scale_intrinsics
+from geomvs._optional import require
+from geomvs.cameras import camera_centers, crop_intrinsics, depth_to_points, scale_intrinsics
 from geomvs.data.dtu import dtu_crop_offsets
-from geomvs.io import camera_centers, select_views, view_selection_scores, write_cam_txt, write_pair_txt, write_pfm
+from geomvs.io import write_cam_txt, write_pair_txt, write_pfm
+from geomvs.view_selection import select_views, view_selection_scores
 from geomvs.io.atomic import atomic_write_bytes
-from geomvs.ply import write_ply
+from geomvs.io.ply import write_ply
 from geomvs.synthetic import Plane, Scene, random_scene, render, ring_cameras
+
+iio = require("imageio.v3", extra="synthetic", purpose="writing synthetic data sets")
+scipy_io = require("scipy.io", extra="synthetic", purpose="writing DTU observation masks")
+scipy_ndimage = require("scipy.ndimage", extra="synthetic", purpose="dilating DTU observation masks")
 
 __all__ = ["SyntheticDTU", "write_synthetic_dtu"]
 
@@ -195,7 +198,7 @@ def _write_obs_mask(folder: Path, number: int, points: np.ndarray, resolution: f
     index = np.rint((points - lo) / resolution).astype(np.int64)
     mask[index[:, 0], index[:, 1], index[:, 2]] = True
     # One voxel of margin: points a little off the true surface still count as observed.
-    mask = scipy.ndimage.binary_dilation(mask, structure=np.ones((3, 3, 3), dtype=bool))
+    mask = scipy_ndimage.binary_dilation(mask, structure=np.ones((3, 3, 3), dtype=bool))
     _write_mat(folder / f"ObsMask{number}_10.mat", {"ObsMask": mask, "BB": np.stack([lo, hi]), "Res": resolution})
     # Every point lies "above" this plane: synthetic scenes have no table to leave out.
     _write_mat(folder / f"Plane{number}.mat", {"P": np.array([[0.0], [0.0], [0.0], [1.0]])})
@@ -204,7 +207,7 @@ def _write_obs_mask(folder: Path, number: int, points: np.ndarray, resolution: f
 def _write_mat(path: Path, variables: dict) -> None:
     """A MATLAB 5 file whose header text is fixed (scipy writes the time of day there), atomically."""
     buffer = io.BytesIO()
-    scipy.io.savemat(buffer, variables)
+    scipy_io.savemat(buffer, variables)
     data = buffer.getvalue()
     header = b"MATLAB 5.0 MAT-file, written by geomvs".ljust(_MAT_HEADER_TEXT)
     atomic_write_bytes(path, header + data[_MAT_HEADER_TEXT:])
@@ -288,7 +291,7 @@ def write_synthetic_dtu(
     k_raw, extrinsics = rig.intrinsics, rig.extrinsics
     k_train = crop_intrinsics(scale_intrinsics(k_raw, 0.5), top, left)
     k_raw_np, ext_np = k_raw.numpy(), extrinsics.numpy()
-    centres = camera_centers(ext_np)
+    centres = camera_centers(extrinsics).numpy()
     names = [f"scan{n}" for n in numbers]
     scenes, ranges = [], []
     scores = np.zeros((num_views, num_views))

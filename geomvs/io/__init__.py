@@ -4,8 +4,10 @@
   the sign of the header scale is the byte order.
 - ``cam.txt`` cameras (:mod:`geomvs.io.cam`): world-to-camera 4x4 extrinsic, 3x3 intrinsic in
   pixels (OpenCV convention: x right, y down, z forward), and a depth line of 2 to 4 numbers.
-- ``pair.txt`` view selection (:mod:`geomvs.io.pair`) and MVSNet's score that produces it
-  (:mod:`geomvs.io.view_selection`).
+- ``pair.txt`` view selection (:mod:`geomvs.io.pair`; MVSNet's score that produces it is an algorithm,
+  :mod:`geomvs.view_selection`).
+- PLY point clouds (:mod:`geomvs.io.ply`): binary little-endian, written atomically; read back through
+  trimesh (``pip install geomvs[io]``), imported only when a PLY is read or written.
 
 Readers return numpy arrays (float32 images, float64 cameras) and NamedTuples; writers accept
 numpy arrays or torch tensors and write atomically (temporary file in the same folder, then
@@ -16,7 +18,7 @@ expected; missing files raise ``FileNotFoundError``.
 from geomvs.io.cam import MVSCamera, read_cam_txt, write_cam_txt
 from geomvs.io.pair import ViewPair, read_pair_txt, write_pair_txt
 from geomvs.io.pfm import PFMImage, read_pfm, read_pfm_with_scale, write_pfm
-from geomvs.io.view_selection import camera_centers, select_views, view_selection_scores
+from geomvs.io.ply import read_ply_points, write_ply
 
 __all__ = [
     "MVSCamera",
@@ -29,7 +31,6 @@ __all__ = [
     "read_pfm",
     "read_pfm_with_scale",
     "write_pfm",
-    "camera_centers",
-    "select_views",
-    "view_selection_scores",
+    "read_ply_points",
+    "write_ply",
 ]

@@ -16,8 +16,8 @@ from typing import NamedTuple
 
 import numpy as np
 import torch
-from scipy.spatial import cKDTree
 
+from geomvs._optional import require
 from geomvs.checks import check_finite, check_shapes
 
 __all__ = [
@@ -75,9 +75,15 @@ def nearest_distances(
     return _nearest(_as_points("query", query), _as_points("reference", reference), upper_bound)
 
 
+def _kd_tree(points: np.ndarray):
+    """scipy's ``cKDTree`` of ``points`` `(N, 3)`, imported on first use (``geomvs[eval]``)."""
+    spatial = require("scipy.spatial", extra="eval", purpose="nearest neighbours of point clouds")
+    return spatial.cKDTree(points)
+
+
 def _nearest(query: np.ndarray, reference: np.ndarray, upper_bound: float) -> np.ndarray:
     """:func:`nearest_distances` on validated float64 arrays."""
-    dist, _ = cKDTree(reference).query(query, k=1, distance_upper_bound=upper_bound, workers=-1)
+    dist, _ = _kd_tree(reference).query(query, k=1, distance_upper_bound=upper_bound, workers=-1)
     return dist
 
 
@@ -120,7 +126,7 @@ class ObservationMask:
             FileNotFoundError: if ``path`` does not exist.
             ValueError: naming the file if a variable is missing or malformed.
         """
-        from scipy.io import loadmat
+        loadmat = require("scipy.io", extra="eval", purpose="reading DTU's .mat files").loadmat
 
         if not Path(path).is_file():
             raise FileNotFoundError(f"{path}: no such observation-mask file")
@@ -166,7 +172,7 @@ def _neighbour_pairs(points: np.ndarray, radius: float, rank: np.ndarray) -> tup
     order: spatially coherent queries are much faster on large clouds than a shuffled order.
     """
     n = len(points)
-    tree = cKDTree(points)
+    tree = _kd_tree(points)
     rows = tree.indices
     k = min(16, n)
     later, earlier = [], []

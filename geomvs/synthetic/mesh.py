@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .._optional import require
 from .scene import T_MIN, Box, Primitive
 
 __all__ = ["MeshObject"]
@@ -26,7 +27,7 @@ class MeshObject(Primitive):
     """
 
     def __init__(self, mesh, *, mapping: str = "triplanar", axis: int = 2, **kwargs) -> None:
-        import trimesh
+        trimesh = require("trimesh", extra="synthetic", purpose="ray casting synthetic meshes")
         from trimesh.ray.ray_triangle import RayMeshIntersector
 
         super().__init__(**kwargs)

@@ -18,6 +18,8 @@ from typing import Sequence
 
 import numpy as np
 
+from .._optional import require
+
 __all__ = [
     "SAMPLE_IMAGES",
     "Texture",
@@ -157,6 +159,7 @@ def _check_size(size: int) -> int:
 
 @functools.lru_cache(maxsize=32)
 def _load_sample(name: str, size: int) -> np.ndarray:
+    skimage = require("skimage", extra="synthetic", purpose="the sample-image textures of synthetic scenes")
     import skimage.data
     import skimage.transform
 

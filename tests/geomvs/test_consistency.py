@@ -181,7 +181,7 @@ def test_missing_depth_is_invalid_and_finite():
     assert not out.valid[0, :, 2:5, 3:7].any() and not out.valid[0, :, 0, 0].any()
     for field in out[:4]:
         assert torch.isfinite(field).all()
-    dyn = dynamic_consistency(*args, thres_view=1)
+    dyn = dynamic_consistency(*args, min_views=1)
     geo = filter_depth(*args, min_views=1)
     for result in (dyn, geo):
         assert not result.mask[0, 2:5, 3:7].any()
@@ -373,7 +373,7 @@ def test_dynamic_matches_naive_loop(views, thres_view, sigma):
     _, depths, k, e = _scene(11, 12, 16)
     noisy = _noisy(depths, sigma, seed=views)
     args = _split(noisy, k, e, 5, [j for j in range(11) if j != 5][:views])
-    out = dynamic_consistency(*args, thres_view=thres_view)
+    out = dynamic_consistency(*args, min_views=thres_view)
     mask, depth, points, count10 = _naive_dynamic(args, thres_view)
     assert 0.05 < mask.mean() < 0.95  # the noise puts pixels on both sides
     np.testing.assert_array_equal(out.mask[0].numpy(), mask)
@@ -382,16 +382,16 @@ def test_dynamic_matches_naive_loop(views, thres_view, sigma):
     np.testing.assert_allclose(out.points[0].numpy(), points, rtol=1e-9, atol=1e-9)
 
 
-def test_dynamic_levels_and_thres_view():
+def test_dynamic_levels_and_min_views():
     assert DYNAMIC_LEVELS == tuple(range(2, 11))
     _, depths, k, e = _scene(6, 16, 20)
     args = _split(_noisy(depths, 0.003), k, e, 0, [1, 2, 3, 4, 5])
-    masks = [dynamic_consistency(*args, thres_view=t).mask for t in (1, 2, 3, 5)]
+    masks = [dynamic_consistency(*args, min_views=t).mask for t in (1, 2, 3, 5)]
     for loose, strict in itertools.pairwise(masks):
         assert bool((strict <= loose).all())
     # Level 10 is the fixed-threshold check at 2.5 px and 10 / 1300.
     level10 = geometric_consistency(*args, pixel_threshold=2.5, depth_threshold=10 / 1300)
-    out = dynamic_consistency(*args, thres_view=3)
+    out = dynamic_consistency(*args, min_views=3)
     assert torch.equal(out.num_consistent, level10.num_consistent)
     torch.testing.assert_close(out.depth, level10.depth)
     torch.testing.assert_close(out.points, level10.points)
@@ -427,8 +427,8 @@ def test_bad_inputs_raise():
         reproject_depth(args[0], args[1][..., :1], *args[2:])
     with pytest.raises(ValueError, match="min_views"):
         filter_depth(*args, min_views=0)
-    with pytest.raises(ValueError, match="thres_view"):
-        dynamic_consistency(*args, thres_view=0)
+    with pytest.raises(ValueError, match="min_views"):
+        dynamic_consistency(*args, min_views=0)
 
 
 # ------------------------------------------------------------------------------------- mixed precision
@@ -441,7 +441,7 @@ def test_consistency_under_autocast_is_the_float32_result():
     with torch.autocast("cpu", dtype=torch.bfloat16):
         trip = reproject_depth(*args)
         filtered = filter_depth(*args, min_views=1)
-        dynamic = dynamic_consistency(*args, thres_view=1)
+        dynamic = dynamic_consistency(*args, min_views=1)
     expected_trip = reproject_depth(*args)
     expected = filter_depth(*args, min_views=1)
     assert trip.reprojected_xy.dtype == filtered.depth.dtype == torch.float32
@@ -449,7 +449,7 @@ def test_consistency_under_autocast_is_the_float32_result():
         assert torch.equal(getattr(trip, name), getattr(expected_trip, name)), name
     assert torch.equal(filtered.mask, expected.mask) and filtered.mask.float().mean() > 0.5
     assert torch.equal(filtered.depth, expected.depth)
-    assert torch.equal(dynamic.mask, dynamic_consistency(*args, thres_view=1).mask)
+    assert torch.equal(dynamic.mask, dynamic_consistency(*args, min_views=1).mask)
 
 
 def test_reduced_precision_depth_maps_are_upcast():

@@ -120,7 +120,6 @@ def test_masks_follow_the_consistency_functions():
                 )
             )
             for (ref, srcs), f in zip(pairs, fused, strict=True):
-                option = {"min_views": 2} if method == "geometric" else {"thres_view": 2}
                 expected = check(
                     noisy[ref][None],
                     noisy[srcs][None],
@@ -128,7 +127,7 @@ def test_masks_follow_the_consistency_functions():
                     e[ref][None],
                     k[srcs][None],
                     e[srcs][None],
-                    **option,
+                    min_views=2,
                 ).mask[0]
                 if conf_threshold is not None:
                     expected = expected & (confidence[ref] > conf_threshold)

@@ -7,7 +7,8 @@ import numpy as np
 
 from geomvs.data import write_synthetic_dtu
 from geomvs.io import read_pfm
-from geomvs_models.cli import main
+from geomvs.apps.cli import main
+from geomvs.apps.pipeline import estimator_inputs
 
 CHECKPOINT = Path(__file__).resolve().parents[1] / "data" / "transmvsnet_reference" / "checkpoint.ckpt"
 
@@ -62,8 +63,8 @@ def test_depth_chunk_bounds_memory_not_the_depth(tmp_path):
     syn = write_synthetic_dtu(tmp_path / "dtu", scans=(1,), num_views=3, train_size=(64, 80), raw_size=(128, 160),
                               num_src=2, num_points=2000)
     batch = default_collate([DTUTestDataset(syn.testing_root, ["scan1"], nviews=3, max_h=64, max_w=96)[0]])
-    whole = transmvsnet_estimator(CHECKPOINT)(batch)
-    chunked = transmvsnet_estimator(CHECKPOINT, depth_chunk=3)(batch)  # 48, 32, 8 hypotheses in chunks of 3
+    whole = transmvsnet_estimator(CHECKPOINT)(*estimator_inputs(batch))
+    chunked = transmvsnet_estimator(CHECKPOINT, depth_chunk=3)(*estimator_inputs(batch))  # chunks of 3 hypotheses
     torch.testing.assert_close(chunked[1], whole[1], rtol=0, atol=1e-5)
     # the same winner everywhere but at float near-ties
     assert ((chunked[0] - whole[0]).abs() < 1e-3).float().mean() > 0.999
@@ -111,15 +112,43 @@ def test_predict_passes_the_depth_search_on_and_names_bad_values(tmp_path, monke
     import geomvs_models.inference as inference
 
     seen = {}
-    monkeypatch.setattr(inference, "transmvsnet_estimator", lambda checkpoint, **options: seen.update(options))
+    monkeypatch.setattr(inference, "transmvsnet_estimator", lambda **options: seen.update(options))
     common = ["predict", "--data", str(tmp_path), "--scans", "x", "--out", str(tmp_path / "o"), "--quiet"]
     with pytest.raises(FileNotFoundError):  # past the estimator, at the missing data set
         main(common + ["--estimator", "transmvsnet", "--stage-depths", "48", "48", "16",
                        "--interval-ratios", "4", "2", "1"])
-    assert seen["num_depths"] == [48, 48, 16] and seen["interval_ratios"] == [4.0, 2.0, 1.0]
+    assert seen["stage_depths"] == [48, 48, 16] and seen["interval_ratios"] == [4.0, 2.0, 1.0]
     monkeypatch.undo()
     with pytest.raises(SystemExit, match="--stage-depths.*multiples of 8"):
         main(common + ["--estimator", "transmvsnet", "--checkpoint", str(CHECKPOINT),
                        "--stage-depths", "48", "30", "8"])
-    with pytest.raises(SystemExit, match="--interval-ratios needs a learned --estimator"):
+    with pytest.raises(SystemExit) as refused:  # not a flag of the plane sweep: argparse's usage error
         main(common + ["--interval-ratios", "4", "2", "1"])
+    assert refused.value.code == 2
+
+
+def test_the_estimator_interface_gives_the_official_call_exactly(tmp_path):
+    """``predict`` adapts a loader's sample to ``(images, cameras, depth_min, depth_max)``; TransMVSNet then derives
+    its stage cameras and base interval itself, bit for bit what the official call takes from the sample."""
+    import torch
+    from torch.utils.data import default_collate
+
+    from geomvs.data import DTUTestDataset
+    from geomvs_models.inference import load_transmvsnet, transmvsnet_estimator
+
+    syn = write_synthetic_dtu(tmp_path / "dtu", scans=(1,), num_views=3, train_size=(64, 80), raw_size=(128, 160),
+                              num_src=2, num_points=2000)
+    batch = default_collate([DTUTestDataset(syn.testing_root, ["scan1"], nviews=3, max_h=64, max_w=96)[0]])
+    with torch.inference_mode():
+        official = load_transmvsnet(CHECKPOINT)(batch["imgs"], batch["proj_matrices"], batch["depth_values"])
+        depth, confidence = transmvsnet_estimator(CHECKPOINT)(*estimator_inputs(batch))
+    assert torch.equal(depth, official["depth"]) and torch.equal(confidence, official["photometric_confidence"])
+
+
+def test_the_plugin_registers_the_estimator_and_train():
+    from geomvs.apps.estimators import load_registry
+
+    registry = load_registry()  # through the installed entry point
+    assert list(registry.estimators) == ["transmvsnet", "plane-sweep"]
+    assert registry.spec("transmvsnet").options() == ("checkpoint", "depth_chunk", "stage_depths", "interval_ratios")
+    assert list(registry.commands) == ["train"]

@@ -26,7 +26,7 @@ def test_official_layout_and_model_card():
 
 def test_demo_default_scores_match_the_readme(tmp_path, capsys):
     """``geomvs demo`` on its defaults, learned model only: the numbers the README prints."""
-    from geomvs_models.cli import main
+    from geomvs.apps.cli import main
 
     assert main(["demo", "--out", str(tmp_path), "--methods", "transmvsnet", "--quiet"]) == 0
     scores = json.loads((tmp_path / "scores.json").read_text())["methods"]["transmvsnet"]

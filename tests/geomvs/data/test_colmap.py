@@ -26,7 +26,8 @@ from geomvs.data.colmap import (
     colmap_to_mvsnet,
     read_colmap_model,
 )
-from geomvs.io import read_cam_txt, read_pair_txt, select_views, view_selection_scores
+from geomvs.io import read_cam_txt, read_pair_txt
+from geomvs.view_selection import select_views, view_selection_scores
 from geomvs.synthetic import random_scene, render, ring_cameras
 
 HEIGHT, WIDTH = 64, 96  # multiples of 32: the loader keeps the size, so K is compared as written

@@ -11,7 +11,7 @@ import torch
 import trimesh
 
 from geomvs.cameras import pixel_transform
-from geomvs.cli import main
+from geomvs.apps.cli import main
 from geomvs.data import DTUTestDataset, DTUTrainDataset, write_synthetic_dtu
 from geomvs.io import read_cam_txt, read_pair_txt, read_pfm
 from geomvs.synthetic import render

@@ -17,30 +17,26 @@ import logging
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable, Mapping, NamedTuple
+from typing import Mapping, NamedTuple
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
+from geomvs._optional import progress_bar
+from geomvs.apps.estimators import Estimator, plane_sweep_estimator
 from geomvs.cameras import MultiViewCameras, depth_to_points, project
 from geomvs.fusion import fuse_depth_maps
-from geomvs.ply import write_ply
-from geomvs.io import ViewPair, select_views, view_selection_scores, write_pair_txt, write_pfm
+from geomvs.io.ply import write_ply
+from geomvs.io import ViewPair, write_pair_txt, write_pfm
+from geomvs.view_selection import select_views, view_selection_scores
 from geomvs.io.atomic import atomic_write_bytes
 from geomvs.metrics import depth_metrics, dtu_scores
-from geomvs.plane_sweep import plane_sweep_depth
 from geomvs.synthetic import random_scene, render, ring_cameras
-from geomvs.visualize import colorize, render_points, save_png
+from geomvs.apps.visualize import colorize, render_points, save_png
 
-__all__ = ["DemoConfig", "DemoMethod", "plane_sweep_method", "run_demo", "sparse_view_pairs"]
+__all__ = ["DemoConfig", "run_demo", "sparse_view_pairs"]
 
 log = logging.getLogger(__name__)
-
-DemoMethod = Callable[[torch.Tensor, MultiViewCameras, torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
-"""A depth estimator for the demo: ``(images (1, V, 3, H, W), cameras (1 x V), depth_min (1,), depth_max (1,))``
--> ``(depth (1, H, W), confidence (1, H, W))`` of view 0; called under ``torch.inference_mode``."""
-
 
 @dataclass(frozen=True)
 class DemoConfig:
@@ -86,21 +82,11 @@ def sparse_view_pairs(depths: torch.Tensor, cameras: MultiViewCameras, *, num_sr
     return select_views(scores, num_src=num_src)
 
 
-def plane_sweep_method(num_depths: int = 128) -> DemoMethod:
-    """The weight-free ZNCC plane sweep (:func:`geomvs.plane_sweep.plane_sweep_depth`) as a :data:`DemoMethod`."""
-
-    def estimate(images, cameras, depth_min, depth_max):
-        result = plane_sweep_depth(images, cameras, depth_min, depth_max, num_depths=num_depths)
-        return result.depth, result.confidence
-
-    return estimate
-
-
 def run_demo(
     out_dir: str | Path,
     config: DemoConfig = DemoConfig(),
     *,
-    methods: Mapping[str, DemoMethod] | None = None,
+    methods: Mapping[str, Estimator] | None = None,
     progress: bool = True,
 ) -> dict:
     """Reconstruct the scene with every method, each from the same images, cameras, pairs and range.
@@ -112,15 +98,16 @@ def run_demo(
     Args:
         out_dir: output folder (created).
         config: :class:`DemoConfig`.
-        methods: name -> :data:`DemoMethod`, run in this order (None: the plane sweep alone, as
-            ``"plane-sweep"``).
+        methods: name -> :class:`~geomvs.apps.estimators.Estimator`, run in this order on the CPU inputs of each
+            reference view (batch 1), under ``torch.inference_mode`` (None: the plane sweep alone, as
+            ``"plane-sweep"``, with ``config.num_depths`` hypotheses).
         progress: show progress bars.
 
     Returns:
         The scores (also written to ``scores.json``): ``{"methods": {name: {"depth", "point_cloud",
         "fused_points", "seconds"}}, "config", "depth_interval_mm", "seconds"}``.
     """
-    methods = dict(methods) if methods is not None else {"plane-sweep": plane_sweep_method(config.num_depths)}
+    methods = dict(methods) if methods is not None else {"plane-sweep": plane_sweep_estimator(num_depths=config.num_depths)}
     if not methods:
         raise ValueError("methods: expected at least one depth estimator, got none")
     out = Path(out_dir)
@@ -164,7 +151,7 @@ class _Reconstruction(NamedTuple):
     fused_points: int
 
 
-def _reconstruct(out: Path, name: str, method: DemoMethod, rendering, rig, cameras: MultiViewCameras,
+def _reconstruct(out: Path, name: str, method: Estimator, rendering, rig, cameras: MultiViewCameras,
                  pairs: list[ViewPair], depth_range: tuple[float, float], config: DemoConfig,
                  progress: bool) -> _Reconstruction:
     """One method: depth of every view, previews, fusion, ``fused.ply``."""
@@ -175,7 +162,7 @@ def _reconstruct(out: Path, name: str, method: DemoMethod, rendering, rig, camer
     depth_min, depth_max = depth_range
     est_depths = torch.zeros(config.num_views, rig.height, rig.width)
     confidences = torch.zeros_like(est_depths)
-    for pair in tqdm(pairs, desc=name, unit="view", disable=not progress):
+    for pair in progress_bar(pairs, desc=name, unit="view", disable=not progress):
         views = [pair.ref_view, *pair.src_views]
         with torch.inference_mode():
             depth, confidence = method(images[None, views], cameras32.select(views), torch.tensor([depth_min]),

@@ -10,29 +10,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import trimesh
 
-from geomvs.io import read_pfm
+from geomvs.io import read_pfm, read_ply_points
 from geomvs.metrics import depth_metrics, dtu_scores, fscore
 
-__all__ = ["read_ply_points", "evaluate_point_cloud", "evaluate_depth_folder"]
-
-
-def read_ply_points(path: str | Path) -> np.ndarray:
-    """The vertices `(N, 3)` float64 of a PLY point cloud or mesh.
-
-    Raises:
-        FileNotFoundError: the file does not exist.
-        ValueError: the file holds no vertices.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: point cloud not found")
-    loaded = trimesh.load(path, process=False)
-    vertices = np.asarray(getattr(loaded, "vertices", np.empty((0, 3))), dtype=np.float64)
-    if vertices.ndim != 2 or vertices.shape[1] != 3 or len(vertices) == 0:
-        raise ValueError(f"{path}: expected a PLY file with vertices, found none")
-    return vertices
+__all__ = ["evaluate_point_cloud", "evaluate_depth_folder"]
 
 
 def evaluate_point_cloud(

@@ -20,30 +20,10 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from geomvs import cameras
 from geomvs.checks import check_finite, check_shapes
 from geomvs.io.pair import ViewPair
 
-__all__ = ["camera_centers", "view_selection_scores", "select_views"]
-
-
-def camera_centers(extrinsics: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
-    """Camera centres in world coordinates, ``c = -R^T t``, from world-to-camera extrinsics.
-
-    :func:`geomvs.cameras.camera_centers` for numpy arrays as well as tensors. Differentiable for torch input; dtype and device follow the input.
-
-    Args:
-        extrinsics: shape `(..., 4, 4)` or `(..., 3, 4)`: world-to-camera ``[R | t]``.
-
-    Returns:
-        shape `(..., 3)`: the centres, numpy for numpy input and torch for torch input.
-
-    >>> camera_centers(torch.eye(4)[None].repeat(2, 1, 1)).shape
-    torch.Size([2, 3])
-    """
-    is_numpy = not isinstance(extrinsics, torch.Tensor)
-    centres = cameras.camera_centers(torch.as_tensor(np.asarray(extrinsics)) if is_numpy else extrinsics)
-    return centres.numpy() if is_numpy else centres
+__all__ = ["view_selection_scores", "select_views"]
 
 
 def view_selection_scores(
@@ -67,7 +47,7 @@ def view_selection_scores(
         visibility: either a bool matrix of shape `(P, V)` (``True`` where view v sees point p)
             or a length-P sequence of per-point arrays of view indices in ``[0, V)``.
         camera_centers: shape `(V, 3)`: camera centres, world coordinates (see
-            :func:`camera_centers`).
+            :func:`geomvs.cameras.camera_centers`).
         theta0: the preferred triangulation angle, degrees.
         sigma1: spread below ``theta0``, degrees.
         sigma2: spread above ``theta0``, degrees.

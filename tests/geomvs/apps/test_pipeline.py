@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from geomvs.cli import main
+from geomvs.apps.cli import main
 from geomvs.data import write_synthetic_dtu
-from geomvs.evaluate import evaluate_point_cloud
+from geomvs.apps.evaluate import evaluate_point_cloud
 from geomvs.io import read_cam_txt, read_pair_txt, read_pfm
 
 

@@ -1,4 +1,4 @@
-"""Binary PLY point clouds, written through trimesh and atomically.
+"""Binary PLY point clouds, written through trimesh and atomically, and read back.
 
 The file holds one ``vertex`` element: ``float x, y, z`` and, with colours, ``uchar red, green, blue,
 alpha`` (alpha 255; trimesh's layout, read by MeshLab, CloudCompare, Open3D and trimesh itself).
@@ -9,14 +9,14 @@ reader never sees a half-written cloud.
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import numpy as np
 import torch
-import trimesh
-
+from geomvs._optional import require
 from geomvs.io.atomic import atomic_write_bytes
 
-__all__ = ["write_ply"]
+__all__ = ["read_ply_points", "write_ply"]
 
 
 def _as_numpy(name: str, array: np.ndarray | torch.Tensor) -> np.ndarray:
@@ -66,5 +66,24 @@ def write_ply(
         header = ["ply", "format binary_little_endian 1.0", "element vertex 0"]
         data = "\n".join(header + [f"property {p}" for p in props] + ["end_header", ""]).encode("ascii")
     else:
+        trimesh = require("trimesh", extra="io", purpose="writing PLY files")
         data = trimesh.PointCloud(pts, colors=rgb).export(file_type="ply", encoding="binary")
     atomic_write_bytes(path, data)
+
+
+def read_ply_points(path: str | Path) -> np.ndarray:
+    """The vertices `(N, 3)` float64 of a PLY point cloud or mesh.
+
+    Raises:
+        FileNotFoundError: the file does not exist.
+        ValueError: the file holds no vertices.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: point cloud not found")
+    trimesh = require("trimesh", extra="io", purpose="reading PLY files")
+    loaded = trimesh.load(path, process=False)
+    vertices = np.asarray(getattr(loaded, "vertices", np.empty((0, 3))), dtype=np.float64)
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or len(vertices) == 0:
+        raise ValueError(f"{path}: expected a PLY file with vertices, found none")
+    return vertices

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from geomvs.cli import main
-from geomvs.demo import DemoConfig, run_demo
+from geomvs.apps.cli import main
+from geomvs.apps.demo import DemoConfig, run_demo
 from geomvs.io import read_pfm
 
 TINY = ["--num-views", "4", "--height", "64", "--width", "80", "--num-depths", "48", "--num-sources", "2", "--quiet"]
@@ -48,9 +48,9 @@ def test_every_method_sees_the_same_inputs(tmp_path):
         return rendering.depths.float(), rendering.mask.float()
 
     config = DemoConfig(num_views=4, height=64, width=80, num_depths=48, num_sources=2)
-    from geomvs.demo import plane_sweep_method
+    from geomvs.apps.estimators import plane_sweep_estimator
 
-    scores = run_demo(tmp_path, config, methods={"oracle": oracle, "plane-sweep": plane_sweep_method(48)},
+    scores = run_demo(tmp_path, config, methods={"oracle": oracle, "plane-sweep": plane_sweep_estimator(num_depths=48)},
                       progress=False)
     assert list(scores["methods"]) == ["oracle", "plane-sweep"]
     assert len(seen) == 4 and all(shape == (1, 3, 3, 64, 80) for shape, _, _ in seen)

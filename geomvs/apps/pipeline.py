@@ -10,59 +10,55 @@
     {out}/{scan}/pair.txt                     the data set's view selection (see predict_dataset)
 
 and ``fuse`` reads that layout back, view by view, into ``{out}/{scan}.ply``. The depth estimator is any
-callable from a batched official-layout sample to ``(depth (B, H, W), confidence (B, H, W))``; this
-module stays free of network code (``geomvs`` never imports ``geomvs_models``).
+:class:`~geomvs.apps.estimators.Estimator`; :func:`predict_dataset` adapts each batched official-layout
+sample to it (images, the finest stage's cameras, the first and last depth sample), once for every
+estimator.
 """
 
 from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Sequence
 
-import imageio.v3 as iio
 import numpy as np
 import torch
-from tqdm import tqdm
 
+from geomvs._optional import progress_bar, require
+from geomvs.apps.estimators import Estimator
 from geomvs.cameras import MultiViewCameras
 from geomvs.fusion import FusedCloud, FusionView, fuse_views
 from geomvs.io import ViewPair, read_cam_txt, read_pair_txt, read_pfm, write_cam_txt, write_pair_txt, write_pfm
 from geomvs.io.atomic import atomic_write_bytes
-from geomvs.plane_sweep import plane_sweep_depth
-from geomvs.ply import write_ply
-from geomvs.visualize import colorize, save_png
+from geomvs.io.ply import write_ply
+from geomvs.apps.visualize import colorize, save_png
 
-__all__ = ["DepthEstimator", "plane_sweep_estimator", "predict_dataset", "fuse_scan", "fuse_output"]
+iio = require("imageio.v3", extra="io", purpose="reading and writing images")
+
+__all__ = ["estimator_inputs", "predict_dataset", "fuse_scan", "fuse_output"]
 
 log = logging.getLogger(__name__)
 
-DepthEstimator = Callable[[dict], tuple[torch.Tensor, torch.Tensor]]
+def estimator_inputs(sample: dict) -> tuple[torch.Tensor, MultiViewCameras, torch.Tensor, torch.Tensor]:
+    """The :class:`~geomvs.apps.estimators.Estimator` inputs of a batched official-layout sample.
 
+    Args:
+        sample: ``imgs`` `(B, V, 3, H, W)`, ``proj_matrices["stage3"]`` `(B, V, 2, 4, 4)` and ``depth_values``
+            `(B, N)` (the loaders of :mod:`geomvs.data`, collated).
 
-def plane_sweep_estimator(*, num_depths: int = 128, window: int = 9,
-                          device: str | torch.device | None = None) -> DepthEstimator:
-    """The weight-free baseline as a :data:`DepthEstimator` (hypotheses span the sample's depth range).
-
-    ``device``: where it runs (None: where the batch is); the maps come back on that device.
+    Returns:
+        ``(images, cameras, depth_min, depth_max)``: the images, the full-resolution cameras, and the first
+        and last depth samples `(B,)`.
     """
-
-    def estimate(batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
-        images = batch["imgs"].to(device)
-        proj = batch["proj_matrices"]["stage3"].to(device)
-        cameras = MultiViewCameras.from_proj_matrices(proj, *images.shape[-2:])
-        values = batch["depth_values"].to(device)
-        result = plane_sweep_depth(
-            images, cameras, values[:, 0], values[:, -1], num_depths=num_depths, window=window
-        )
-        return result.depth, result.confidence
-
-    return estimate
+    images = sample["imgs"]
+    cameras = MultiViewCameras.from_proj_matrices(sample["proj_matrices"]["stage3"], *images.shape[-2:])
+    values = sample["depth_values"]
+    return images, cameras, values[:, 0], values[:, -1]
 
 
 def predict_dataset(
     dataset: torch.utils.data.Dataset,
-    estimator: DepthEstimator,
+    estimator: Estimator,
     out_dir: str | Path,
     *,
     progress: bool = True,
@@ -78,7 +74,8 @@ def predict_dataset(
     Args:
         dataset: yields official-layout samples (``imgs``, ``proj_matrices``, ``depth_values``,
             ``filename`` ``"{scan}/{}/{ref:08d}{}"``, ``view_ids``), e.g. the loaders of :mod:`geomvs.data`.
-        estimator: batched sample -> ``(depth, confidence)``, each `(B, H, W)`.
+        estimator: the depth estimator (:class:`~geomvs.apps.estimators.Estimator`), called on
+            :func:`estimator_inputs` of every sample.
         out_dir: output folder.
         progress: show a progress bar.
 
@@ -90,9 +87,9 @@ def predict_dataset(
     selection = {(scan, entry.ref_view): entry
                  for scan, entries in (getattr(dataset, "pairs", None) or {}).items() for entry in entries}
     loader = torch.utils.data.DataLoader(dataset, batch_size=1, shuffle=False)
-    for batch in tqdm(loader, desc="predict", unit="view", disable=not progress):
+    for batch in progress_bar(loader, desc="predict", unit="view", disable=not progress):
         with torch.inference_mode():
-            depth, confidence = estimator(batch)
+            depth, confidence = estimator(*estimator_inputs(batch))
         filename = batch["filename"][0]
         scan = filename.split("/")[0]
         ref = int(batch["view_ids"][0, 0])

@@ -4,7 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from geomvs.io import ViewPair, camera_centers, read_pair_txt, select_views, view_selection_scores, write_pair_txt
+from geomvs.cameras import camera_centers
+from geomvs.io import ViewPair, read_pair_txt, write_pair_txt
+from geomvs.view_selection import select_views, view_selection_scores
 
 
 def _naive_scores(points, visible, centres, theta0=5.0, sigma1=1.0, sigma2=10.0):
@@ -134,13 +136,12 @@ def test_camera_centers_torch(batch):
     torch.testing.assert_close(camera_centers(ext[..., :3, :]), centres)
 
 
-def test_camera_centers_numpy_and_closed_form():
-    ext = _random_extrinsics((5,), seed=1).numpy()
+def test_camera_centers_closed_form():
+    ext = _random_extrinsics((5,), seed=1)
     centres = camera_centers(ext)
-    assert isinstance(centres, np.ndarray) and centres.shape == (5, 3)
     for v in range(5):
-        np.testing.assert_allclose(centres[v], -ext[v, :3, :3].T @ ext[v, :3, 3], rtol=1e-12)
-    assert camera_centers(np.eye(4)).tolist() == [0.0, 0.0, 0.0]
+        torch.testing.assert_close(centres[v], -ext[v, :3, :3].T @ ext[v, :3, 3], rtol=1e-12, atol=1e-12)
+    assert camera_centers(torch.eye(4, dtype=torch.float64)).tolist() == [0.0, 0.0, 0.0]
     f32 = camera_centers(torch.eye(4, dtype=torch.float32))
     assert f32.dtype == torch.float32
 

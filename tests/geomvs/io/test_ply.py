@@ -5,7 +5,7 @@ import pytest
 import torch
 import trimesh
 
-from geomvs.ply import write_ply
+from geomvs.io.ply import write_ply
 
 
 def _cloud(n, seed=0):

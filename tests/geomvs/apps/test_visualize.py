@@ -5,7 +5,7 @@ import pytest
 import torch
 from skimage.io import imread
 
-from geomvs.visualize import colorize, depth_preview, render_points
+from geomvs.apps.visualize import colorize, depth_preview, render_points
 
 
 def test_colorize_orders_values_and_blacks_out_the_mask():

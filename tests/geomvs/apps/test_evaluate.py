@@ -5,10 +5,10 @@ import json
 import numpy as np
 import pytest
 
-from geomvs.cli import main
-from geomvs.evaluate import evaluate_depth_folder, evaluate_point_cloud
+from geomvs.apps.cli import main
+from geomvs.apps.evaluate import evaluate_depth_folder, evaluate_point_cloud
 from geomvs.io import write_pfm
-from geomvs.ply import write_ply
+from geomvs.io.ply import write_ply
 
 
 def _grid(spacing=1.0, n=20):

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import imageio.v3 as iio
 import numpy as np
 import torch
 
+from geomvs._optional import require
 from geomvs.cameras import project
 from geomvs.io.atomic import atomic_write_bytes
+
+iio = require("imageio.v3", extra="io", purpose="writing PNG pictures")
 
 __all__ = ["colorize", "save_png", "depth_preview", "render_points"]
 

@@ -1,5 +1,10 @@
-"""The ``geomvs`` command line: ``geomvs demo`` runs the main job on the embedded default; ``geomvs evaluate``
-scores reconstructions."""
+"""The ``geomvs`` command: one entry point for every command, its estimators and those plugins add.
+
+``geomvs demo`` runs the main job on the embedded default, ``predict`` / ``fuse`` / ``evaluate`` walk a data
+set, ``synthetic`` writes procedural data sets; installed plugins (``geomvs.plugins`` entry points, see
+:mod:`geomvs.apps.estimators`) add estimators and commands, e.g. ``geomvs_models`` adds ``--estimator
+transmvsnet`` and ``geomvs train``. ``python -m geomvs`` is the same command.
+"""
 
 from __future__ import annotations
 
@@ -9,18 +14,16 @@ import sys
 from dataclasses import fields
 from pathlib import Path
 
-__all__ = ["main"]
+from geomvs.apps.estimators import Registry, load_registry
+
+__all__ = ["build_parser", "main"]
 
 
-def _demo(args: argparse.Namespace, demo_methods: dict) -> int:
-    from geomvs.demo import DemoConfig, run_demo
+def _demo(args: argparse.Namespace, registry: Registry) -> int:
+    from geomvs.apps.demo import DemoConfig, run_demo
 
     config = DemoConfig(**{f.name: getattr(args, f.name) for f in fields(DemoConfig)})
-    names = args.methods or list(demo_methods)
-    unknown = [name for name in names if name not in demo_methods]
-    if unknown:
-        raise SystemExit(f"geomvs demo: --methods: unknown {unknown}; expected some of {list(demo_methods)}")
-    methods = {name: demo_methods[name](args, config) for name in names}
+    methods = {name: _build(registry, name, args, "demo") for name in _demo_methods(args.methods, registry)}
     scores = run_demo(args.out, config, methods=methods, progress=not args.quiet)
     print(f"\nsynthetic scene {config.seed} ({config.num_views} views, {config.height}x{config.width}, "
           f"depth interval {scores['depth_interval_mm']:.2f} mm) -> {args.out}")
@@ -36,16 +39,10 @@ def _demo(args: argparse.Namespace, demo_methods: dict) -> int:
     return 0
 
 
-def _plane_sweep_demo(args: argparse.Namespace, config):
-    from geomvs.demo import plane_sweep_method
-
-    return plane_sweep_method(config.num_depths)
-
-
 def _evaluate(args: argparse.Namespace) -> int:
     import json
 
-    from geomvs.evaluate import evaluate_depth_folder, evaluate_point_cloud
+    from geomvs.apps.evaluate import evaluate_depth_folder, evaluate_point_cloud
     from geomvs.io.atomic import atomic_write_bytes
 
     if not (args.pred or args.depth_est):
@@ -118,25 +115,21 @@ def _dataset(args: argparse.Namespace):
     return data.MVSNetFolderDataset(folders, nviews=args.nviews, max_h=args.max_h, max_w=args.max_w)
 
 
-def _predict(args: argparse.Namespace, estimators: dict) -> int:
+def _predict(args: argparse.Namespace, registry: Registry) -> int:
     import torch
 
-    from geomvs.pipeline import predict_dataset
+    from geomvs.apps.pipeline import predict_dataset
 
-    if args.estimator not in estimators:
-        raise SystemExit(f"geomvs predict: --estimator must be one of {sorted(estimators)}, got {args.estimator!r}")
-    if args.depth_chunk is not None and args.depth_chunk < 1:
-        raise SystemExit(f"geomvs predict: --depth-chunk must be a positive integer, got {args.depth_chunk}")
     if args.device is None:
         args.device = "cuda" if torch.cuda.is_available() else "cpu"
-    estimator = estimators[args.estimator](args)
+    estimator = _build(registry, args.estimator, args, "predict")
     folders = predict_dataset(_dataset(args), estimator, args.out, progress=not args.quiet)
     print(f"wrote depth maps of {len(folders)} scan(s) under {args.out}")
     return 0
 
 
 def _fuse(args: argparse.Namespace) -> int:
-    from geomvs.pipeline import fuse_output
+    from geomvs.apps.pipeline import fuse_output
 
     options = {"conf_threshold": args.conf_threshold, "min_views": args.min_views}
     for path in fuse_output(args.out, method=args.method, progress=not args.quiet, **options):
@@ -144,49 +137,90 @@ def _fuse(args: argparse.Namespace) -> int:
     return 0
 
 
-def _plane_sweep(args: argparse.Namespace):
-    from geomvs.pipeline import plane_sweep_estimator
+def _build(registry: Registry, name: str, args: argparse.Namespace, command: str):
+    """Estimator ``name`` from its own flags; a value its factory refuses exits with the factory's message."""
+    try:
+        return registry.spec(name).from_args(args, device=args.device)
+    except ValueError as error:
+        raise SystemExit(f"geomvs {command}: --estimator {name}: {error}") from error
 
-    for flag in ("checkpoint", "stage_depths", "interval_ratios"):
-        if getattr(args, flag) is not None:
-            raise SystemExit(f"geomvs predict: --{flag.replace('_', '-')} needs a learned --estimator")
-    return plane_sweep_estimator(num_depths=args.num_depths, device=args.device)
+
+def _demo_methods(requested: list[str] | None, registry: Registry) -> list[str]:
+    """The demo's methods: those asked for, else every registered estimator (plugins first)."""
+    names = requested or list(registry.estimators)
+    unknown = [name for name in names if name not in registry.estimators]
+    if unknown:
+        raise SystemExit(f"geomvs demo: --methods: unknown {unknown}; expected some of {list(registry.estimators)}")
+    return names
 
 
-def build_parser(
-    estimators: dict | None = None, extra_commands=None, demo_methods: dict | None = None
-) -> argparse.ArgumentParser:
-    """The command-line parser.
+class _SharedFlags:
+    """A parser through which several estimators add their flags: a flag another one added already is shared
+    (``demo --checkpoint`` for every learned method), not an argparse conflict."""
+
+    def __init__(self, group):
+        self._group = group
+        self._seen = group._option_string_actions if hasattr(group, "_option_string_actions") else {}
+
+    def add_argument(self, *flags, **options):
+        if any(flag in self._seen for flag in flags):
+            return None
+        return self._group.add_argument(*flags, **options)
+
+
+def _chosen(argv: list[str] | None, registry: Registry) -> tuple[str | None, list[str]]:
+    """The sub-command and the estimators named on the command line, read before the full parse so that only
+    their flags are added."""
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("command", nargs="?")
+    pre.add_argument("--estimator", default="plane-sweep")
+    pre.add_argument("--methods", nargs="+")
+    known, _ = pre.parse_known_args(argv)
+    if known.command == "predict":
+        return known.command, [known.estimator] if known.estimator in registry.estimators else []
+    if known.command == "demo":
+        return known.command, [name for name in known.methods or registry.estimators if name in registry.estimators]
+    return known.command, []
+
+
+def build_parser(registry: Registry, argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The command-line parser: the built-in commands, then the registry's.
 
     Args:
-        estimators: ``predict --estimator`` names -> factories taking the parsed args.
-        extra_commands: called with the subparsers object to add a model package's commands (each sets
-            ``run`` as its default).
-        demo_methods: ``demo --methods`` names -> factories ``(args, DemoConfig) -> DemoMethod``, run
-            before the plane sweep (which is always available as ``plane-sweep``).
+        registry: estimators and plugin commands (:func:`~geomvs.apps.estimators.load_registry`).
+        argv: the arguments to be parsed (None: ``sys.argv[1:]``); the flags of the estimators they name
+            (``predict --estimator``, ``demo --methods``) are added, and only those.
     """
-    estimators = {"plane-sweep": _plane_sweep, **(estimators or {})}
-    demo_methods = {**(demo_methods or {}), "plane-sweep": _plane_sweep_demo}
-    parser = argparse.ArgumentParser(prog="geomvs", description=__doc__)
+    command, chosen = _chosen(sys.argv[1:] if argv is None else argv, registry)
+    listing = "; ".join(f"{spec.name}: {spec.summary}" for spec in registry.estimators.values())
+    parser = argparse.ArgumentParser(
+        prog="geomvs", description="Multi-view stereo with geomvs: demo, predict, fuse, evaluate, synthetic data"
+        + "".join(f", {name}" for name in registry.commands) + ".",
+    )
     commands = parser.add_subparsers(dest="command", required=True)
 
-    from geomvs.demo import DemoConfig
+    from geomvs.apps.demo import DemoConfig
 
     demo = commands.add_parser(
         "demo",
         help="reconstruct a built-in synthetic scene with each depth method (depth -> fusion -> scores)",
         description="Render a procedural scene, estimate every view's depth with each method (by default "
-        f"all of: {', '.join(demo_methods)}), fuse a point cloud per method and score depth and cloud against "
-        "the exact ground truth.",
+        f"all of: {', '.join(registry.estimators)}), fuse a point cloud per method and score depth and cloud "
+        "against the exact ground truth.",
+        epilog=f"Estimators: {listing}.",
     )
-    demo.add_argument("--methods", nargs="+", help=f"depth methods to run (default: {' '.join(demo_methods)})")
+    demo.add_argument("--methods", nargs="+", help=f"depth methods to run (default: {' '.join(registry.estimators)})")
     demo.add_argument("--out", default="out/demo", help="output folder (default: out/demo)")
     for field in fields(DemoConfig):
         demo.add_argument(f"--{field.name.replace('_', '-')}", dest=field.name, type=type(field.default),
                           default=field.default, help=f"(default: {field.default})")
-    demo.add_argument("--checkpoint", help="weights of the learned methods (default: the shipped ones)")
+    demo.add_argument("--device", default="cpu", help="where the methods run (default: cpu)")
     demo.add_argument("--quiet", action="store_true", help="no progress bars")
-    demo.set_defaults(run=lambda args: _demo(args, demo_methods))
+    if command == "demo":
+        shared = _SharedFlags(demo.add_argument_group("options of the methods"))
+        for name in chosen:
+            _add_flags(registry.estimators[name], shared)
+    demo.set_defaults(run=lambda args: _demo(args, registry))
 
     evaluate = commands.add_parser(
         "evaluate",
@@ -216,6 +250,7 @@ def build_parser(
         help="estimate the depth of every view of a data set (PFM depth + confidence, PNG previews)",
         description="Run a depth estimator over a data set in a published layout and write, per scan, "
         "depth_est/, confidence/, cams/, images/, preview/ and pair.txt (the official TransMVSNet layout).",
+        epilog=f"Estimators: {listing}. Each has its own options: geomvs predict --estimator NAME --help.",
     )
     predict.add_argument("--data", required=True, help="data set root")
     predict.add_argument("--layout", choices=["mvsnet", "dtu-test", "tanks"], default="mvsnet",
@@ -223,23 +258,17 @@ def build_parser(
     predict.add_argument("--scans", nargs="*", help="scan / scene names")
     predict.add_argument("--list", help="file with one scan name per line")
     predict.add_argument("--out", required=True, help="output folder")
-    predict.add_argument("--estimator", default="plane-sweep", help=f"one of {sorted(estimators)}")
-    predict.add_argument("--checkpoint", help="model checkpoint for a learned estimator (default: its shipped weights)")
+    predict.add_argument("--estimator", default="plane-sweep", choices=list(registry.estimators),
+                         help="the depth estimator (default: plane-sweep)")
     predict.add_argument("--nviews", type=int, default=5, help="views per sample, reference included")
     predict.add_argument("--max-h", type=int, default=None, help="resize to fit this height (multiple of 32)")
     predict.add_argument("--max-w", type=int, default=None, help="resize to fit this width (multiple of 32)")
-    predict.add_argument("--num-depths", type=int, default=128, help="plane-sweep hypotheses")
     predict.add_argument("--device", help="cpu, cuda, cuda:1, ... (default: cuda when available)")
-    predict.add_argument("--depth-chunk", type=int, help="learned estimators: hypotheses warped at a time per cost "
-                         "volume; bounds the cost volume's memory, same depth (default: all at once)")
-    predict.add_argument("--stage-depths", type=int, nargs=3, metavar="D",
-                         help="learned cascades: hypotheses per stage, coarse to fine (default: the checkpoint's, "
-                         "officially 48 32 8)")
-    predict.add_argument("--interval-ratios", type=float, nargs=3, metavar="R",
-                         help="learned cascades: each stage's hypothesis spacing in base intervals (default: the "
-                         "checkpoint's, officially 4 1 0.5)")
     predict.add_argument("--quiet", action="store_true", help="no progress bars")
-    predict.set_defaults(run=lambda args: _predict(args, estimators))
+    if command == "predict":
+        for name in chosen:
+            _add_flags(registry.estimators[name], predict.add_argument_group(f"options of --estimator {name}"))
+    predict.set_defaults(run=lambda args: _predict(args, registry))
 
     fuse = commands.add_parser("fuse", help="fuse the depth maps written by predict into one PLY per scan")
     fuse.add_argument("--out", required=True, help="the folder predict wrote")
@@ -273,21 +302,28 @@ def build_parser(
                            help="probability that a surface gets checkers, many finer than a 1/4-resolution "
                                 "feature map resolves: harder training scenes (default: 0.1)")
     synthetic.set_defaults(run=_synthetic)
-    if extra_commands is not None:
-        extra_commands(commands)
+    for spec in registry.commands.values():
+        spec.add_parser(commands)
     return parser
 
 
-def main(
-    argv: list[str] | None = None, *, estimators: dict | None = None, extra_commands=None,
-    demo_methods: dict | None = None,
-) -> int:
-    """Entry point; a model package passes its ``estimators``, ``extra_commands`` and ``demo_methods`` (see
-    ``geomvs_models.cli``)."""
+def _add_flags(spec, parser) -> None:
+    if spec.add_arguments is not None:
+        spec.add_arguments(parser)
+
+
+def main(argv: list[str] | None = None, *, registry: Registry | None = None) -> int:
+    """The ``geomvs`` command.
+
+    Args:
+        argv: arguments (None: ``sys.argv[1:]``).
+        registry: estimators and commands (None: :func:`~geomvs.apps.estimators.load_registry`, the built-in
+            ones and every installed plugin's).
+
+    Returns:
+        The exit status.
+    """
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    args = build_parser(estimators, extra_commands, demo_methods).parse_args(argv)
+    registry = load_registry() if registry is None else registry
+    args = build_parser(registry, argv).parse_args(argv)
     return args.run(args)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

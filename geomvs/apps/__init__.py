@@ -1,0 +1,12 @@
+"""The applications built on the geomvs ops: the command line, the demo, the data-set pipeline, scoring, pictures.
+
+- :mod:`geomvs.apps.estimators`: the depth-estimator interface and the registry of estimators and commands.
+- :mod:`geomvs.apps.cli`: the ``geomvs`` command (``python -m geomvs``).
+- :mod:`geomvs.apps.demo`: the README's main job, a synthetic scene reconstructed and scored end to end.
+- :mod:`geomvs.apps.pipeline`: ``predict`` over a data set in the official output layout, and ``fuse``.
+- :mod:`geomvs.apps.evaluate`: ``evaluate``, point clouds and depth maps against ground truth.
+- :mod:`geomvs.apps.visualize`: colour maps, previews and point-cloud renderings.
+
+Nothing under ``geomvs`` outside this package imports it; the ops stay usable without the applications'
+dependencies (``pip install geomvs[all]`` installs those).
+"""
