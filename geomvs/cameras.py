@@ -13,10 +13,17 @@ resized:
   "same" padding, as feature pyramids do), so the official stage intrinsics (1/4, 1/2, 1) use it.
 * ``"center"``: ``cx' = (cx + 0.5) sx - 0.5``; exact for area/bilinear resizes with
   ``align_corners=False`` (``F.interpolate``, ``skimage.transform.resize``), which align pixel edges.
+
+Kornia cameras: every op of the package that takes a :class:`MultiViewCameras` takes Kornia's cameras through
+:meth:`MultiViewCameras.from_kornia` (a sequence of V ``kornia.geometry.camera.PinholeCamera``, batch B each,
+the reference first, one image size), and :meth:`MultiViewCameras.to_kornia` gives them back. The ops on bare
+tensors take a ``PinholeCamera``'s ``intrinsics[:, :3, :3]`` and ``extrinsics`` as they are (Kornia's
+extrinsics are world-to-camera as well, and its pixel centres are integers too).
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -39,9 +46,13 @@ __all__ = [
     "project",
     "unproject",
     "depth_to_points",
+    "STAGE_SCALES",
 ]
 
 ResizeConvention = Literal["corner", "center"]
+
+STAGE_SCALES = {"stage1": 0.25, "stage2": 0.5, "stage3": 1.0}
+"""Image scale of each stage of the official layout (``proj_matrices[stage]``), coarse to fine."""
 
 
 @full_precision
@@ -195,7 +206,9 @@ def camera_centers(extrinsics: torch.Tensor) -> torch.Tensor:
 
 
 @full_precision
-def project(points: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def project(
+    points: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Project world points into a camera.
 
     Args:
@@ -304,7 +317,7 @@ class MultiViewCameras:
             raise ValueError(f"height, width: expected positive sizes, got {self.height}x{self.width}")
 
     @classmethod
-    def from_proj_matrices(cls, proj_matrices: torch.Tensor, height: int, width: int) -> "MultiViewCameras":
+    def from_proj_matrices(cls, proj_matrices: torch.Tensor, height: int, width: int) -> MultiViewCameras:
         """From the official TransMVSNet layout.
 
         Args:
@@ -314,6 +327,83 @@ class MultiViewCameras:
         """
         check_shapes({"proj_matrices": (proj_matrices, "B V 2 4 4")})
         return cls(proj_matrices[:, :, 1, :3, :3], proj_matrices[:, :, 0], height, width)
+
+    @classmethod
+    def from_sample(cls, sample: Mapping, stage: str = "stage3") -> MultiViewCameras:
+        """The cameras of one stage of a batched sample in the official layout (:mod:`geomvs.data`'s loaders).
+
+        The image size is the stage's scale of the images' (:data:`STAGE_SCALES`: 1/4, 1/2, 1), rounded as
+        :meth:`scaled` rounds, which is the size of that stage's features.
+
+        Args:
+            sample: ``sample["imgs"]`` of shape `(B, V, 3, H, W)` and ``sample["proj_matrices"][stage]`` of shape
+                `(B, V, 2, 4, 4)` (see :meth:`from_proj_matrices`); a loader's sample batched by a ``DataLoader``.
+            stage: ``"stage1"``, ``"stage2"`` or ``"stage3"``.
+
+        Returns:
+            The cameras of that stage, K at ``round(H * scale) x round(W * scale)``.
+
+        Raises:
+            ValueError: for a bad stage name, a missing key, or shapes that do not match (an unbatched sample
+                among them).
+        """
+        if stage not in STAGE_SCALES:
+            raise ValueError(f"stage: expected one of {', '.join(map(repr, STAGE_SCALES))}, got {stage!r}")
+        for key in ("imgs", "proj_matrices"):
+            if key not in sample:
+                raise ValueError(f"sample: expected the key {key!r} of the official layout, found {sorted(sample)}")
+        if stage not in sample["proj_matrices"]:
+            raise ValueError(
+                f"sample['proj_matrices']: expected the key {stage!r}, found {sorted(sample['proj_matrices'])}"
+            )
+        proj_matrices = sample["proj_matrices"][stage]
+        dims = check_shapes(
+            {
+                "sample['imgs']": (sample["imgs"], "B V 3 H W"),
+                f"sample['proj_matrices'][{stage!r}]": (proj_matrices, "B V 2 4 4"),
+            }
+        )
+        scale = STAGE_SCALES[stage]
+        return cls.from_proj_matrices(proj_matrices, round(dims["H"] * scale), round(dims["W"] * scale))
+
+    @classmethod
+    def from_kornia(cls, cameras: Sequence[PinholeCamera]) -> MultiViewCameras:
+        """From V Kornia cameras (batch B each, one image size), the reference first; differentiable.
+
+        Args:
+            cameras: V ``PinholeCamera`` with intrinsics `(B, 4, 4)` (``K`` in the top-left, identity
+                elsewhere), extrinsics `(B, 4, 4)` (world-to-camera) and height, width `(B,)`.
+
+        Returns:
+            ``MultiViewCameras`` with intrinsics `(B, V, 3, 3)` and extrinsics `(B, V, 4, 4)`.
+
+        Raises:
+            ValueError: for no camera, batches or image sizes that differ, or a 4x4 intrinsics that is not
+                ``K`` padded with the identity.
+        """
+        cameras = list(cameras)
+        if not cameras or not all(isinstance(c, PinholeCamera) for c in cameras):
+            raise ValueError(f"cameras: expected a non-empty sequence of PinholeCamera, got {cameras!r}")
+        shapes = {(tuple(c.intrinsics.shape), tuple(c.extrinsics.shape)) for c in cameras}
+        if len(shapes) != 1:
+            raise ValueError(
+                f"cameras: expected one batch for every view, got (intrinsics, extrinsics) shapes {sorted(shapes)}"
+            )
+        intrinsics = torch.stack([c.intrinsics for c in cameras], dim=1)
+        extrinsics = torch.stack([c.extrinsics for c in cameras], dim=1)
+        check_shapes({"cameras' intrinsics": (intrinsics, "B V 4 4"), "cameras' extrinsics": (extrinsics, "B V 4 4")})
+        padding = intrinsics.detach().clone()
+        padding[..., :3, :3] = torch.eye(3, dtype=padding.dtype, device=padding.device)
+        if not torch.equal(padding, torch.eye(4, dtype=padding.dtype, device=padding.device).expand_as(padding)):
+            raise ValueError("cameras: expected intrinsics (B, 4, 4) with K in the top-left and the identity elsewhere")
+        sizes = torch.stack([torch.stack((c.height, c.width), dim=-1) for c in cameras]).reshape(-1, 2)
+        if not bool((sizes == sizes[:1]).all()):
+            raise ValueError(
+                "cameras: expected one image size for every view and batch element, got (height, width) "
+                f"{sizes.unique(dim=0).tolist()}"
+            )
+        height, width = (int(x) for x in sizes[0])
+        return cls(intrinsics[..., :3, :3], extrinsics, height, width)
 
     def proj_matrices(self) -> torch.Tensor:
         """The official layout `(B, V, 2, 4, 4)`: extrinsics, then K in the top-left of zeros."""
@@ -325,13 +415,15 @@ class MultiViewCameras:
 
     @property
     def batch_size(self) -> int:
+        """B."""
         return self.intrinsics.shape[0]
 
     @property
     def num_views(self) -> int:
+        """V, the reference included."""
         return self.intrinsics.shape[1]
 
-    def scaled(self, scale: float, *, convention: ResizeConvention = "corner") -> "MultiViewCameras":
+    def scaled(self, scale: float, *, convention: ResizeConvention = "corner") -> MultiViewCameras:
         """Cameras of the images resized by ``scale`` (sizes rounded to the nearest pixel).
 
         ``K`` is scaled by ``scale`` itself, not by the rounded size ratio, as the official code does (and as
@@ -342,51 +434,56 @@ class MultiViewCameras:
         intrinsics = scale_intrinsics(self.intrinsics, scale, convention=convention)
         return MultiViewCameras(intrinsics, self.extrinsics, height, width)
 
-    def resized(self, height: int, width: int, *, convention: ResizeConvention = "corner") -> "MultiViewCameras":
+    def resized(self, height: int, width: int, *, convention: ResizeConvention = "corner") -> MultiViewCameras:
         """Cameras of the images resized to ``height x width`` (per-axis scales ``new / old``)."""
         intrinsics = scale_intrinsics(
             self.intrinsics, width / self.width, height / self.height, convention=convention
         )
         return MultiViewCameras(intrinsics, self.extrinsics, height, width)
 
-    def cropped(self, top: int, left: int, height: int, width: int) -> "MultiViewCameras":
+    def cropped(self, top: int, left: int, height: int, width: int) -> MultiViewCameras:
         """Cameras of the crop ``[top:top + height, left:left + width]``."""
         return MultiViewCameras(crop_intrinsics(self.intrinsics, top, left), self.extrinsics, height, width)
 
-    def select(self, views: list[int]) -> "MultiViewCameras":
+    def select(self, views: list[int]) -> MultiViewCameras:
         """The cameras of the given views, in that order (the first becomes the reference)."""
         return MultiViewCameras(self.intrinsics[:, views], self.extrinsics[:, views], self.height, self.width)
 
     def projection_matrices(self) -> torch.Tensor:
-        """shape `(B, V, 4, 4)`: world to ``(u z, v z, z, 1)`` per view."""
+        """Shape `(B, V, 4, 4)`: world to ``(u z, v z, z, 1)`` per view."""
         return projection_matrix(self.intrinsics, self.extrinsics)
 
     def pixel_transforms(self) -> torch.Tensor:
-        """shape `(B, V, 4, 4)`: ``src_pix_from_ref_pix`` for every view (identity for view 0)."""
+        """Shape `(B, V, 4, 4)`: ``src_pix_from_ref_pix`` for every view (identity for view 0)."""
         views = self.num_views
         ref_k = self.intrinsics[:, :1].expand(-1, views, -1, -1)
         ref_e = self.extrinsics[:, :1].expand(-1, views, -1, -1)
         return pixel_transform(ref_k, ref_e, self.intrinsics, self.extrinsics)
 
     def src_from_ref(self) -> torch.Tensor:
-        """shape `(B, V, 4, 4)`: rigid transforms from the reference camera frame to each view's."""
+        """Shape `(B, V, 4, 4)`: rigid transforms from the reference camera frame to each view's."""
         return relative_transform(self.extrinsics, self.extrinsics[:, :1].expand_as(self.extrinsics))
 
     def centers(self) -> torch.Tensor:
-        """shape `(B, V, 3)`: camera centres in world coordinates."""
+        """Shape `(B, V, 3)`: camera centres in world coordinates."""
         return camera_centers(self.extrinsics)
 
+    def to_kornia(self) -> list[PinholeCamera]:
+        """Kornia's cameras of every view, the inverse of :meth:`from_kornia`: V ``PinholeCamera``, batch B each."""
+        return [self.pinhole(view) for view in range(self.num_views)]
+
     def pinhole(self, view: int) -> PinholeCamera:
-        """Kornia's ``PinholeCamera`` (batch B) for one view."""
+        """Kornia's ``PinholeCamera`` (batch B) of one view: intrinsics `(B, 4, 4)`, extrinsics `(B, 4, 4)`."""
         batch = self.batch_size
         intrinsics = torch.eye(4, dtype=self.intrinsics.dtype, device=self.intrinsics.device).repeat(batch, 1, 1)
         intrinsics[:, :3, :3] = self.intrinsics[:, view]
         size = torch.full((batch,), 1, dtype=self.intrinsics.dtype, device=self.intrinsics.device)
         return PinholeCamera(intrinsics, self.extrinsics[:, view].clone(), size * self.height, size * self.width)
 
-    def to(self, *args, **kwargs) -> "MultiViewCameras":
+    def to(self, *args, **kwargs) -> MultiViewCameras:
         """Move/cast both tensors (same arguments as ``Tensor.to``)."""
-        return MultiViewCameras(self.intrinsics.to(*args, **kwargs), self.extrinsics.to(*args, **kwargs), self.height, self.width)
+        intrinsics, extrinsics = self.intrinsics.to(*args, **kwargs), self.extrinsics.to(*args, **kwargs)
+        return MultiViewCameras(intrinsics, extrinsics, self.height, self.width)
 
 
 def homogeneous_pixels(height: int, width: int, like: torch.Tensor) -> torch.Tensor:

@@ -1,12 +1,16 @@
 from pathlib import Path
 
+import imageio.v3 as iio
 import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from kornia.geometry.camera import PinholeCamera
 from torch.autograd import gradcheck
+from torch.utils.data import default_collate
 
 from geomvs.cameras import (
+    STAGE_SCALES,
     MultiViewCameras,
     camera_centers,
     crop_intrinsics,
@@ -18,6 +22,8 @@ from geomvs.cameras import (
     scale_intrinsics,
     unproject,
 )
+from geomvs.data import STAGES, MVSNetFolderDataset
+from geomvs.io import write_cam_txt, write_pair_txt
 
 REFERENCE = Path(__file__).resolve().parents[1] / "data" / "transmvsnet_reference"
 
@@ -408,6 +414,138 @@ def test_multiview_cameras_reject_bad_input(rig):
         MultiViewCameras.from_proj_matrices(torch.zeros(2, 3, 4, 4), 12, 16)
 
 
+# ------------------------------------------------------------------------------------------ from_sample
+
+
+def _write_mvsnet_folder(path, views=3, height=40, width=70):
+    """A tiny MVSNet scene folder (images, cams, pair.txt) with per-view K and poses; returns the full-size K."""
+    intrinsics = []
+    for folder in ("cams", "images"):
+        (path / folder).mkdir(parents=True)
+    for view in range(views):
+        k = np.array([[50.0 + view, 0.0, width / 2], [0.0, 52.0, height / 2 - view], [0.0, 0.0, 1.0]])
+        extrinsic = np.eye(4)
+        extrinsic[:3, 3] = [3.0 * view, -1.0, 0.5 * view]
+        write_cam_txt(path / "cams" / f"{view:08d}_cam.txt", extrinsic, k, [1.0, 0.05])
+        pixels = np.random.default_rng(view).integers(0, 256, (height, width, 3), dtype=np.uint8)
+        iio.imwrite(path / "images" / f"{view:08d}.png", pixels)
+        intrinsics.append(k)
+    pairs = [(v, [u for u in range(views) if u != v], [1.0] * (views - 1)) for v in range(views)]
+    write_pair_txt(path / "pair.txt", pairs)
+    return np.stack(intrinsics)
+
+
+def test_from_sample_reads_a_loader_batch(tmp_path):
+    intrinsics = _write_mvsnet_folder(tmp_path / "scene")
+    data = MVSNetFolderDataset(tmp_path / "scene", nviews=3, ndepths=8)
+    batch = default_collate([data[0], data[2]])
+    assert batch["imgs"].shape == (2, 3, 3, 32, 64)  # 40x70 floored to multiples of 32
+    for stage, scale in STAGE_SCALES.items():
+        cams = MultiViewCameras.from_sample(batch, stage)
+        assert (cams.batch_size, cams.num_views, cams.height, cams.width) == (2, 3, 32 * scale, 64 * scale)
+        expected = MultiViewCameras.from_proj_matrices(batch["proj_matrices"][stage], cams.height, cams.width)
+        assert torch.equal(cams.intrinsics, expected.intrinsics) and torch.equal(cams.extrinsics, expected.extrinsics)
+        # Independently of the loader's layout: the K written to the files, resized to 32x64, then scaled.
+        views = batch["view_ids"][1].tolist()
+        k = torch.from_numpy(intrinsics[views]) * torch.tensor([64 / 70, 32 / 40, 1.0], dtype=torch.float64)[:, None]
+        k[:, :2] *= scale
+        torch.testing.assert_close(cams.intrinsics[1].double(), k, rtol=1e-6, atol=1e-5)
+    assert STAGE_SCALES.keys() == set(STAGES)
+
+
+@pytest.mark.parametrize("height,width", [(26, 38), (30, 42)])
+def test_from_sample_rounds_sizes_as_scaled(rig, height, width):
+    cams = rig(batch=2, views=4, height=height, width=width)
+    proj = {stage: cams.scaled(scale).proj_matrices() for stage, scale in STAGE_SCALES.items()}
+    sample = {"imgs": torch.zeros(2, 4, 3, height, width), "proj_matrices": proj}
+    for stage, scale in STAGE_SCALES.items():
+        read, scaled = MultiViewCameras.from_sample(sample, stage), cams.scaled(scale)
+        assert (read.height, read.width) == (scaled.height, scaled.width)
+        assert torch.equal(read.intrinsics, scaled.intrinsics)
+    assert MultiViewCameras.from_sample(sample).height == height  # stage3 by default
+
+
+def test_from_sample_rejects_bad_input(rig):
+    cams = rig(batch=2, views=3)
+    sample = {"imgs": torch.zeros(2, 3, 3, 12, 16), "proj_matrices": {"stage3": cams.proj_matrices()}}
+    with pytest.raises(ValueError, match="stage: expected one of 'stage1', 'stage2', 'stage3', got 'stage4'"):
+        MultiViewCameras.from_sample(sample, "stage4")
+    with pytest.raises(ValueError, match="expected the key 'stage1'"):
+        MultiViewCameras.from_sample(sample, "stage1")
+    with pytest.raises(ValueError, match="expected the key 'imgs'"):
+        MultiViewCameras.from_sample({"proj_matrices": sample["proj_matrices"]})
+    with pytest.raises(ValueError, match="expected the key 'proj_matrices'"):
+        MultiViewCameras.from_sample({"imgs": sample["imgs"]})
+    with pytest.raises(ValueError, match=r"sample\['imgs'\]"):
+        MultiViewCameras.from_sample({**sample, "imgs": sample["imgs"][0]})  # not batched
+    with pytest.raises(ValueError, match=r"sample\['proj_matrices'\]\['stage3'\]: dimension V is 2"):
+        MultiViewCameras.from_sample({**sample, "proj_matrices": {"stage3": cams.proj_matrices()[:, :2]}})
+
+
+# ------------------------------------------------------------------------------------------------ kornia
+
+
+@pytest.mark.parametrize("batch,views", [(1, 2), (2, 3), (3, 5)])
+def test_kornia_round_trip(rig, batch, views):
+    cams = rig(batch=batch, views=views, skew=0.3)
+    pinholes = cams.to_kornia()
+    assert len(pinholes) == views and all(isinstance(p, PinholeCamera) for p in pinholes)
+    for view, pinhole in enumerate(pinholes):
+        assert pinhole.batch_size == batch
+        assert torch.equal(pinhole.intrinsics[:, :3, :3], cams.intrinsics[:, view])
+        assert torch.equal(pinhole.extrinsics, cams.extrinsics[:, view])
+        assert torch.equal(pinhole.intrinsics, cams.pinhole(view).intrinsics)
+    back = MultiViewCameras.from_kornia(pinholes)
+    assert torch.equal(back.intrinsics, cams.intrinsics) and torch.equal(back.extrinsics, cams.extrinsics)
+    assert (back.height, back.width) == (cams.height, cams.width)
+
+
+def test_from_kornia_cameras_of_kornia(rig):
+    """Cameras filled in Kornia's own 4x4 layout (not through to_kornia) give the same transforms."""
+    cams = rig(batch=2, views=3)
+    pinholes = []
+    size = torch.ones(2, dtype=torch.float64)
+    for view in range(3):
+        intrinsics = torch.eye(4, dtype=torch.float64).repeat(2, 1, 1)
+        pinhole = PinholeCamera(intrinsics, cams.extrinsics[:, view].clone(), 12 * size, 16 * size)
+        k = cams.intrinsics[:, view]
+        pinhole.intrinsics[:, 0, 0], pinhole.intrinsics[:, 1, 1] = k[:, 0, 0], k[:, 1, 1]
+        pinhole.intrinsics[:, 0, 2], pinhole.intrinsics[:, 1, 2] = k[:, 0, 2], k[:, 1, 2]
+        pinholes.append(pinhole)
+    back = MultiViewCameras.from_kornia(pinholes)
+    assert torch.equal(back.pixel_transforms(), cams.pixel_transforms())
+
+
+def test_from_kornia_is_differentiable(rig):
+    cams = rig(batch=1, views=2)
+    intrinsics = cams.intrinsics.clone().requires_grad_()
+    extrinsics = cams.extrinsics.clone().requires_grad_()
+
+    def transforms(k, e):
+        pinholes = MultiViewCameras(k, e, cams.height, cams.width).to_kornia()
+        return MultiViewCameras.from_kornia(pinholes).pixel_transforms()
+
+    assert gradcheck(transforms, (intrinsics, extrinsics))
+
+
+def test_from_kornia_rejects_bad_input(rig):
+    pinholes = rig(batch=2, views=3).to_kornia()
+    with pytest.raises(ValueError, match="non-empty sequence of PinholeCamera"):
+        MultiViewCameras.from_kornia([])
+    with pytest.raises(ValueError, match="non-empty sequence of PinholeCamera"):
+        MultiViewCameras.from_kornia([pinholes[0], torch.eye(4)])
+    other_batch = rig(batch=1, views=3).to_kornia()
+    with pytest.raises(ValueError, match="one batch for every view"):
+        MultiViewCameras.from_kornia([pinholes[0], other_batch[1]])
+    other_size = rig(batch=2, views=3, height=10).to_kornia()
+    with pytest.raises(ValueError, match=r"one image size .* \[\[10.0, 16.0\], \[12.0, 16.0\]\]"):
+        MultiViewCameras.from_kornia([pinholes[0], other_size[1]])
+    padded = pinholes[1].clone()
+    padded.intrinsics[:, 3, 2] = 1.0
+    with pytest.raises(ValueError, match="K in the top-left and the identity elsewhere"):
+        MultiViewCameras.from_kornia([pinholes[0], padded])
+
+
 # ------------------------------------------------------------------------------------- mixed precision
 
 
@@ -429,7 +567,8 @@ def test_reduced_precision_cameras_are_upcast(dtu_cameras):
     half_k, half_e = cams.intrinsics.bfloat16(), cams.extrinsics.bfloat16()
     out = pixel_transform(half_k[:, 0], half_e[:, 0], half_k[:, 1], half_e[:, 1])
     assert out.dtype == torch.float32
-    assert torch.equal(out, pixel_transform(half_k[:, 0].float(), half_e[:, 0].float(), half_k[:, 1].float(), half_e[:, 1].float()))
+    upcast = pixel_transform(half_k[:, 0].float(), half_e[:, 0].float(), half_k[:, 1].float(), half_e[:, 1].float())
+    assert torch.equal(out, upcast)
 
 
 def test_project_unproject_under_autocast(dtu_cameras, autocast):
