@@ -12,27 +12,28 @@ features come back in the source features' dtype.
 
 from __future__ import annotations
 
-from typing import Iterator, NamedTuple
+from collections.abc import Iterator
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
 
+from geomvs.cameras import MultiViewCameras, homogeneous_pixels
 from geomvs.checks import check_shapes
-from geomvs.cameras import homogeneous_pixels
 from geomvs.precision import at_least_float32, autocast_disabled, full_precision
 
-__all__ = ["Warped", "WarpChunk", "sampling_grid", "warp_features", "warp_chunks"]
+__all__ = ["Warped", "WarpChunk", "sampling_grid", "warp_features", "warp_chunks", "warp_views", "warp_source_views"]
 
 # Source depths below this (behind or at the camera) read zero: the default of ``min_depth``.
 MIN_SOURCE_DEPTH = 1e-6
 
 
 class Warped(NamedTuple):
-    """Result of :func:`warp_features`.
+    """Result of :func:`warp_features` (one source view) and :func:`warp_views` (S views, shapes with an S).
 
     Attributes:
-        features: shape `(B, C, D, H, W)`: source features on the reference grid.
-        valid: shape `(B, D, H, W)`: in front of the source camera and inside its image
+        features: shape `(B, C, D, H, W)` or `(B, S, C, D, H, W)`: source features on the reference grid.
+        valid: shape `(B, D, H, W)` or `(B, S, D, H, W)`: in front of the source camera and inside its image
             (pixel centres within ``[0, W - 1] x [0, H - 1]``, up to a few ulps of rounding).
     """
 
@@ -169,6 +170,89 @@ def warp_features(
     for start, stop, sampled, chunk_valid in chunks:
         features[:, :, start:stop], valid[:, start:stop] = sampled, chunk_valid
     return Warped(features, valid)
+
+
+def warp_views(
+    src_features: torch.Tensor,
+    depths: torch.Tensor,
+    src_pix_from_ref_pix: torch.Tensor,
+    *,
+    depth_chunk: int | None = None,
+    min_depth: float = MIN_SOURCE_DEPTH,
+) -> Warped:
+    """Warp S source views onto the reference grid at every depth hypothesis: :func:`warp_features` per view.
+
+    The result is that of :func:`warp_features` on each view, stacked; the views are warped one at a time
+    into the stacked output, so the temporaries (grids) are those of one view. Same precision policy as
+    :func:`warp_features`.
+
+    Args:
+        src_features: shape `(B, S, C, Hs, Ws)`: source-view features.
+        depths: shape `(B, D, H, W)`: per-pixel reference depth hypotheses, shared by the views.
+        src_pix_from_ref_pix: shape `(B, S, 4, 4)`: per view, from :func:`geomvs.cameras.pixel_transform`
+            (``MultiViewCameras.pixel_transforms()[:, 1:]``).
+        depth_chunk: as in :func:`warp_features`.
+        min_depth: source depths below this read zero.
+
+    Returns:
+        :class:`Warped` with features `(B, S, C, D, H, W)` in the dtype of ``src_features`` and valid
+        `(B, S, D, H, W)`.
+
+    >>> warped = warp_views(torch.rand(1, 2, 4, 6, 8), torch.ones(1, 3, 6, 8), torch.eye(4).expand(1, 2, 4, 4))
+    >>> tuple(warped.features.shape), tuple(warped.valid.shape)
+    ((1, 2, 4, 3, 6, 8), (1, 2, 3, 6, 8))
+    """
+    dims = check_shapes(
+        {
+            "src_features": (src_features, "B S C Hs Ws"),
+            "depths": (depths, "B D H W"),
+            "src_pix_from_ref_pix": (src_pix_from_ref_pix, "B S 4 4"),
+        }
+    )
+    batch, views, channels = dims["B"], dims["S"], dims["C"]
+    num_depths, height, width = dims["D"], dims["H"], dims["W"]
+    features = src_features.new_empty(batch, views, channels, num_depths, height, width)
+    valid = torch.empty(batch, views, num_depths, height, width, dtype=torch.bool, device=depths.device)
+    for view in range(views):
+        warped = warp_features(
+            src_features[:, view], depths, src_pix_from_ref_pix[:, view], depth_chunk=depth_chunk, min_depth=min_depth
+        )
+        features[:, view], valid[:, view] = warped
+    return Warped(features, valid)
+
+
+def warp_source_views(
+    src_features: torch.Tensor,
+    depths: torch.Tensor,
+    cameras: MultiViewCameras,
+    *,
+    depth_chunk: int | None = None,
+    min_depth: float = MIN_SOURCE_DEPTH,
+) -> Warped:
+    """:func:`warp_views` of the source views of ``cameras`` (views 1 to V - 1) onto its reference (view 0).
+
+    Kornia cameras come in through :meth:`geomvs.cameras.MultiViewCameras.from_kornia`.
+
+    Args:
+        src_features: shape `(B, V - 1, C, H, W)`: features of the source views, in the cameras' order.
+        depths: shape `(B, D, H, W)`: reference depth hypotheses.
+        cameras: the V cameras, intrinsics at ``H x W`` (the features' and the hypotheses' size).
+        depth_chunk: as in :func:`warp_features`.
+        min_depth: source depths below this read zero.
+
+    Returns:
+        :class:`Warped` with features `(B, V - 1, C, D, H, W)` and valid `(B, V - 1, D, H, W)`.
+
+    Raises:
+        ValueError: for shapes that do not match the cameras (batch, views, size).
+    """
+    check_shapes(
+        {"src_features": (src_features, "B S C H W"), "depths": (depths, "B D H W")},
+        {"B": cameras.batch_size, "S": cameras.num_views - 1, "H": cameras.height, "W": cameras.width},
+    )
+    return warp_views(
+        src_features, depths, cameras.pixel_transforms()[:, 1:], depth_chunk=depth_chunk, min_depth=min_depth
+    )
 
 
 def warp_chunks(

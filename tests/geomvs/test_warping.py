@@ -7,7 +7,15 @@ from torch.autograd import gradcheck
 
 from geomvs.cameras import MultiViewCameras, pixel_transform
 from geomvs.hypotheses import uniform_hypotheses
-from geomvs.warping import WarpChunk, Warped, sampling_grid, warp_chunks, warp_features
+from geomvs.warping import (
+    WarpChunk,
+    Warped,
+    sampling_grid,
+    warp_chunks,
+    warp_features,
+    warp_source_views,
+    warp_views,
+)
 
 
 def _naive(features, depths, transform, min_depth=1e-6):
@@ -123,7 +131,7 @@ def test_backward_matches_naive_loop(rig, rng):
         inputs = [x.clone().requires_grad_() for x in (features, depths, transform)]
         (fn(*inputs) * weights).sum().backward()
         grads.append([x.grad for x in inputs])
-    for ours, theirs in zip(*grads):
+    for ours, theirs in zip(*grads, strict=True):
         torch.testing.assert_close(ours, theirs, atol=1e-8, rtol=1e-8)
 
 
@@ -368,3 +376,95 @@ def test_warp_chunks_without_valid_and_bad_input(rig, rng):
     # bfloat16 features are sampled in float32 and stay float32 for the cost built from them
     chunk = next(warp_chunks(features.float().bfloat16(), depths.float(), transform.float()))
     assert chunk.features.dtype == torch.float32
+
+
+# ------------------------------------------------------------------------------------------ several views
+
+
+def _views_case(rig, rng, batch, views, num_depths, dtype=torch.float64, height=5, width=6, channels=3):
+    """Source features of every rig view but the reference, and hypotheses of which some land behind a view."""
+    cams = rig(batch=batch, views=views + 1, height=height, width=width, dtype=dtype)
+    features = torch.randn(batch, views, channels, height, width, generator=rng, dtype=torch.float64).to(dtype)
+    depths = -0.5 + 4.5 * torch.rand(batch, num_depths, height, width, generator=rng, dtype=torch.float64)
+    return cams, features, depths.to(dtype)
+
+
+@pytest.mark.parametrize("batch,views,num_depths,chunk", [(1, 1, 1, None), (2, 2, 3, None), (3, 4, 5, 2)])
+def test_warp_views_equals_a_loop_over_views(rig, rng, dtype, batch, views, num_depths, chunk):
+    cams, features, depths = _views_case(rig, rng, batch, views, num_depths, dtype)
+    transforms = cams.pixel_transforms()[:, 1:]
+    warped = warp_views(features, depths, transforms, depth_chunk=chunk)
+    assert isinstance(warped, Warped)
+    assert warped.features.shape == (batch, views, 3, num_depths, 5, 6) and warped.features.dtype == dtype
+    assert warped.valid.shape == (batch, views, num_depths, 5, 6) and warped.valid.dtype == torch.bool
+    for view in range(views):
+        expected = warp_features(features[:, view], depths, transforms[:, view])
+        assert torch.equal(warped.features[:, view], expected.features)
+        assert torch.equal(warped.valid[:, view], expected.valid)
+    assert warped.valid.any() and not warped.valid.all()
+    # and one view against the per-pixel reference, so that the loop is not the only witness
+    naive, naive_valid = _naive(features[:, -1].double(), depths.double(), transforms[:, -1].double())
+    tol = {"atol": 1e-5, "rtol": 1e-5} if dtype == torch.float32 else {"atol": 1e-10, "rtol": 1e-10}
+    torch.testing.assert_close(warped.features[:, -1].double(), naive, **tol)
+    if dtype == torch.float64:  # in float32 a point on the border may round to either side
+        assert torch.equal(warped.valid[:, -1], naive_valid)
+
+
+@pytest.mark.parametrize("batch,views", [(1, 1), (2, 3)])
+def test_warp_source_views_slices_the_camera_transforms(rig, rng, batch, views):
+    cams, features, depths = _views_case(rig, rng, batch, views, 4)
+    warped = warp_source_views(features, depths, cams, depth_chunk=3, min_depth=0.1)
+    expected = warp_views(features, depths, cams.pixel_transforms()[:, 1:], min_depth=0.1)
+    assert torch.equal(warped.features, expected.features) and torch.equal(warped.valid, expected.valid)
+    # kornia cameras reach it through from_kornia
+    from_kornia = warp_source_views(features, depths, MultiViewCameras.from_kornia(cams.to_kornia()), min_depth=0.1)
+    assert torch.equal(from_kornia.features, expected.features)
+
+
+def test_warp_views_gradcheck(rig, rng):
+    cams, features, depths = _views_case(rig, rng, 1, 2, 2, height=3, width=4, channels=2)
+    depths = depths.abs() + 1.5
+    inputs = (features.requires_grad_(), depths.requires_grad_(), cams.pixel_transforms()[:, 1:].requires_grad_())
+    assert gradcheck(lambda f, d, t: warp_views(f, d, t).features, inputs)
+    assert gradcheck(lambda f, d, t: warp_views(f, d, t, depth_chunk=1).features, inputs)
+    extrinsics = cams.extrinsics.clone().requires_grad_()
+
+    def through_cameras(e):
+        return warp_source_views(features, depths, MultiViewCameras(cams.intrinsics, e, 3, 4)).features
+
+    assert gradcheck(through_cameras, (extrinsics,))
+
+
+def test_warp_views_rejects_bad_input(rig, rng):
+    cams, features, depths = _views_case(rig, rng, 2, 2, 3)
+    transforms = cams.pixel_transforms()[:, 1:]
+    with pytest.raises(ValueError, match="src_pix_from_ref_pix: dimension S is 3 but src_features has S=2"):
+        warp_views(features, depths, cams.pixel_transforms())
+    with pytest.raises(ValueError, match="src_features"):
+        warp_views(features[:, 0], depths, transforms)
+    with pytest.raises(ValueError, match="depths: dimension B is 1"):
+        warp_views(features, depths[:1], transforms)
+    with pytest.raises(ValueError, match="depth_chunk"):
+        warp_views(features, depths, transforms, depth_chunk=0)
+    with pytest.raises(ValueError, match="src_features: dimension S is 2 but given has S=1"):
+        warp_source_views(features, depths, cams.select([0, 1]))
+    with pytest.raises(ValueError, match="src_features: dimension H is 5 but given has H=10"):
+        warp_source_views(features, depths, cams.scaled(2.0))
+    with pytest.raises(ValueError, match="depths: dimension W is 3 but"):
+        warp_source_views(features, depths[..., :3], cams)
+
+
+@pytest.mark.parametrize("reduced_features", [False, True])
+def test_warp_views_under_autocast(dtu_cameras, autocast, reduced_features):
+    device, dtype = autocast
+    cams = dtu_cameras(views=3, height=128, width=160, device=device)
+    gen = torch.Generator(device=device).manual_seed(0)
+    features = torch.randn(1, 2, 8, 128, 160, generator=gen, device=device)
+    features = features.to(dtype) if reduced_features else features
+    hyp = 500.0 + 200.0 * torch.rand(1, 3, 128, 160, generator=gen, device=device)
+    with torch.autocast(device, dtype=dtype):
+        warped = warp_source_views(features, hyp, cams)
+    reference = warp_views(features.float(), hyp, cams.pixel_transforms()[:, 1:])
+    assert warped.features.dtype == features.dtype
+    assert torch.equal(warped.features, reference.features.to(features.dtype))
+    assert torch.equal(warped.valid, reference.valid) and reference.valid.float().mean() > 0.5
