@@ -268,6 +268,9 @@ def unproject(
 def depth_to_points(depth: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor) -> torch.Tensor:
     """World points of every pixel of a depth map.
 
+    Not Kornia's ``depth_to_3d_v2``: it drops the skew ``K[0, 1]``, so it equals this only for skew-free
+    intrinsics (``tests/geomvs/test_kornia_interop.py`` compares the two there).
+
     Args:
         depth: shape `(B, H, W)`: camera z per pixel.
         intrinsics: shape `(B, 3, 3)`.
@@ -284,7 +287,14 @@ def depth_to_points(depth: torch.Tensor, intrinsics: torch.Tensor, extrinsics: t
 
 
 def _pixel_grid(height: int, width: int, like: torch.Tensor) -> torch.Tensor:
-    """Integer pixel centres ``(H, W, 2)`` as (u, v), in ``like``'s dtype and device."""
+    """Integer pixel centres ``(H, W, 2)`` as (u, v), in ``like``'s dtype and device.
+
+    The values of ``kornia.geometry.create_meshgrid(H, W, normalized_coordinates=False)[0]``, built here because
+    Kornia's is slower: it returns a transposed view of a ``(W, H, 2)`` stack, which the flattening in
+    :func:`depth_to_points` then copies (0.78 vs 0.16 ms at 512x640, 6.1 vs 1.2 ms at 1152x1600, float32,
+    median of ``torch.utils.benchmark`` on a 2-core CPU; ``tests/geomvs/test_kornia_interop.py`` checks the
+    values are identical).
+    """
     v, u = torch.meshgrid(
         torch.arange(height, dtype=like.dtype, device=like.device),
         torch.arange(width, dtype=like.dtype, device=like.device),
@@ -487,7 +497,13 @@ class MultiViewCameras:
 
 
 def homogeneous_pixels(height: int, width: int, like: torch.Tensor) -> torch.Tensor:
-    """Integer pixel centres as homogeneous ``(3, H * W)`` rows (u, v, 1), row-major, for warping."""
+    """Integer pixel centres as homogeneous ``(3, H * W)`` rows (u, v, 1), row-major, for warping.
+
+    The values of Kornia's ``create_meshgrid(H, W, normalized_coordinates=False)`` made homogeneous
+    (``convert_points_to_homogeneous``) and transposed, built here because that route is 5-10x slower: 1.94 vs
+    0.18 ms at 512x640 and 10.9 vs 2.2 ms at 1152x1600 (float32, median of ``torch.utils.benchmark`` on a 2-core
+    CPU; ``tests/geomvs/test_kornia_interop.py`` checks the values are identical).
+    """
     v, u = torch.meshgrid(
         torch.arange(height, dtype=like.dtype, device=like.device),
         torch.arange(width, dtype=like.dtype, device=like.device),

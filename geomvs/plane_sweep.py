@@ -16,8 +16,8 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 
-from geomvs.checks import check_shapes
 from geomvs.cameras import MultiViewCameras
+from geomvs.checks import check_shapes
 from geomvs.hypotheses import inverse_depth_hypotheses, uniform_hypotheses
 from geomvs.regression import max_probability, winner_take_all
 from geomvs.warping import warp_features
@@ -42,7 +42,15 @@ class PlaneSweepResult(NamedTuple):
 
 
 def _box_mean(x: torch.Tensor, window: int) -> torch.Tensor:
-    """Mean over a ``window x window`` neighbourhood of the last two dims (replicate padding)."""
+    """Mean over a ``window x window`` neighbourhood of the last two dims (replicate padding).
+
+    Not ``kornia.filters.box_blur(..., border_type="replicate")``, although its border mode is this one and it is
+    faster on CPU (separable: 357 vs 683 ms for a `(16, 1, 512, 640)` stack, window 9, median of
+    ``torch.utils.benchmark`` on a loaded 2-core CPU): its two 1D passes round differently (up to 6e-7 on the
+    means), and the ZNCC's ``E[x^2] - E[x]^2`` amplifies that on flat patches, to 0.034 (median 4e-5) on
+    skimage's camera image, so the scores would change; its 2D form is a convolution on CPU, which autocast runs
+    in bfloat16, and was not faster (176 vs 140 ms).
+    """
     shape = x.shape
     flat = x.reshape(-1, 1, *shape[-2:])
     pad = window // 2

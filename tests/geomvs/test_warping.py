@@ -2,7 +2,6 @@ import math
 
 import pytest
 import torch
-from kornia.geometry.depth import DepthWarper
 from torch.autograd import gradcheck
 
 from geomvs.cameras import MultiViewCameras, pixel_transform
@@ -133,26 +132,6 @@ def test_backward_matches_naive_loop(rig, rng):
         grads.append([x.grad for x in inputs])
     for ours, theirs in zip(*grads, strict=True):
         torch.testing.assert_close(ours, theirs, atol=1e-8, rtol=1e-8)
-
-
-# ------------------------------------------------------------------------------------------- kornia
-
-
-def test_matches_kornia_depth_warper_on_fronto_parallel_planes(rig, dtype, rng):
-    cams = rig(batch=2, height=12, width=16, dtype=dtype)
-    image = torch.rand(2, 3, 12, 16, generator=rng, dtype=torch.float64).to(dtype)
-    planes = torch.tensor([2.5, 3.5, 5.0], dtype=dtype)
-    depths = planes[None, :, None, None].expand(2, 3, 12, 16)
-    for view in (1, 2):
-        warped = warp_features(image, depths, cams.pixel_transforms()[:, view])
-        # Kornia warps the other way round: the depth lives in its "src" frame (our reference), the image in
-        # its "dst" frame (our source).
-        warper = DepthWarper(cams.pinhole(view), 12, 16)
-        warper.compute_projection_matrix(cams.pinhole(0))
-        for d in range(3):
-            expected = warper(depths[:, d : d + 1], image)
-            tol = {"atol": 1e-5, "rtol": 1e-5} if dtype == torch.float32 else {"atol": 1e-10, "rtol": 1e-10}
-            torch.testing.assert_close(warped.features[:, :, d], expected, **tol)
 
 
 # ---------------------------------------------------------------------------------------- properties
