@@ -20,6 +20,7 @@ Conventions, declared once for the whole package:
 """
 
 from geomvs.cameras import (
+    STAGE_SCALES,
     MultiViewCameras,
     camera_centers,
     crop_intrinsics,
@@ -62,11 +63,20 @@ from geomvs.plane_sweep import PlaneSweepResult, plane_sweep_depth, zncc
 from geomvs.io.ply import write_ply
 from geomvs.regression import entropy, max_probability, mvsnet_confidence, soft_argmin, winner_take_all
 from geomvs.view_selection import select_views, view_selection_scores
-from geomvs.warping import WarpChunk, Warped, sampling_grid, warp_chunks, warp_features
+from geomvs.warping import (
+    WarpChunk,
+    Warped,
+    sampling_grid,
+    warp_chunks,
+    warp_features,
+    warp_source_views,
+    warp_views,
+)
 
 __version__ = "0.1.0"
 
 __all__ = [
+    "STAGE_SCALES",
     "MultiViewCameras",
     "camera_centers",
     "crop_intrinsics",
@@ -120,4 +130,6 @@ __all__ = [
     "sampling_grid",
     "warp_chunks",
     "warp_features",
+    "warp_source_views",
+    "warp_views",
 ]

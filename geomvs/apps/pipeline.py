@@ -50,10 +50,8 @@ def estimator_inputs(sample: dict) -> tuple[torch.Tensor, MultiViewCameras, torc
         ``(images, cameras, depth_min, depth_max)``: the images, the full-resolution cameras, and the first
         and last depth samples `(B,)`.
     """
-    images = sample["imgs"]
-    cameras = MultiViewCameras.from_proj_matrices(sample["proj_matrices"]["stage3"], *images.shape[-2:])
     values = sample["depth_values"]
-    return images, cameras, values[:, 0], values[:, -1]
+    return sample["imgs"], MultiViewCameras.from_sample(sample), values[:, 0], values[:, -1]
 
 
 def predict_dataset(

@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 import torch
 
-from geomvs.cameras import camera_centers
 from geomvs.io import ViewPair, read_pair_txt, write_pair_txt
 from geomvs.view_selection import select_views, view_selection_scores
 
@@ -114,47 +113,6 @@ def test_no_covisible_points():
 def test_scores_reject(points, visibility, centres, kwargs, message):
     with pytest.raises(ValueError, match=message):
         view_selection_scores(points, visibility, centres, **kwargs)
-
-
-def _random_extrinsics(batch, dtype=torch.float64, seed=0):
-    gen = torch.Generator().manual_seed(seed)
-    q, _ = torch.linalg.qr(torch.randn(*batch, 3, 3, generator=gen, dtype=dtype))
-    ext = torch.eye(4, dtype=dtype).repeat(*batch, 1, 1)
-    ext[..., :3, :3] = q
-    ext[..., :3, 3] = torch.randn(*batch, 3, generator=gen, dtype=dtype) * 5
-    return ext
-
-
-@pytest.mark.parametrize("batch", [(1,), (4,), (2, 3), ()])
-def test_camera_centers_torch(batch):
-    ext = _random_extrinsics(batch)
-    centres = camera_centers(ext)
-    assert isinstance(centres, torch.Tensor) and centres.shape == (*batch, 3) and centres.dtype == torch.float64
-    homog = torch.cat([centres, torch.ones(*batch, 1, dtype=ext.dtype)], dim=-1)
-    mapped = (ext @ homog[..., None])[..., 0]
-    torch.testing.assert_close(mapped[..., :3], torch.zeros_like(centres), atol=1e-12, rtol=0)
-    torch.testing.assert_close(camera_centers(ext[..., :3, :]), centres)
-
-
-def test_camera_centers_closed_form():
-    ext = _random_extrinsics((5,), seed=1)
-    centres = camera_centers(ext)
-    for v in range(5):
-        torch.testing.assert_close(centres[v], -ext[v, :3, :3].T @ ext[v, :3, 3], rtol=1e-12, atol=1e-12)
-    assert camera_centers(torch.eye(4, dtype=torch.float64)).tolist() == [0.0, 0.0, 0.0]
-    f32 = camera_centers(torch.eye(4, dtype=torch.float32))
-    assert f32.dtype == torch.float32
-
-
-def test_camera_centers_gradcheck():
-    ext = _random_extrinsics((2,), seed=2).requires_grad_(True)
-    assert torch.autograd.gradcheck(camera_centers, (ext,))
-
-
-@pytest.mark.parametrize("shape", [(3,), (3, 3), (2, 4, 3), (4, 5)])
-def test_camera_centers_reject(shape):
-    with pytest.raises(ValueError, match=r"extrinsics: expected shape \(\.\.\., 4, 4\)"):
-        camera_centers(torch.zeros(shape))
 
 
 def _naive_select(scores, num_src):
