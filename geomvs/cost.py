@@ -358,7 +358,7 @@ def variance_volume(
             )
             for start, stop, warped, valid in chunks:
                 if masked:
-                    valid = valid[:, None].to(dtype)
+                    valid = valid[:, None].to(warped.dtype)
                     # in place is safe for autograd: the product's backward needs only the mask
                     warped = warped.mul_(valid)
                     count[:, :, start:stop] += valid

@@ -370,12 +370,13 @@ def test_variance_volume_masked_matches_naive_masked_variance(rig, rng, dtype, c
 
 def test_variance_volume_masked_differs_where_sources_are_invalid(rig, rng):
     # The measured case: 5 views, depths from close to far, so many cells lie outside some source image.
-    ref, src, hypotheses, transforms = _scene(rig, rng, sources=4, channels=3, num_depths=6)
-    hypotheses = torch.linspace(0.8, 6.0, 6, dtype=torch.float64)[None, :, None, None].expand(2, 6, 6, 7)
+    ref, src, hypotheses, transforms = _scene(rig, rng, sources=4, channels=3, num_depths=6, height=16, width=20)
+    hypotheses = torch.linspace(2.0, 6.0, 6, dtype=torch.float64)[None, :, None, None].expand(2, 6, 16, 20)
     masked = variance_volume(ref, src, hypotheses, transforms, depth_chunk=4)
     unmasked = variance_volume(ref, src, hypotheses, transforms, masked=False, depth_chunk=4)
     partial = masked.view_count < 5
-    assert float(partial.double().mean()) > 0.3
+    # Most cells miss a source (95 % here), some see all five views (173 cells).
+    assert float(partial.double().mean()) > 0.3 and int((~partial).sum()) > 50
     expected, count = _naive_masked_variance(*_stacked_warp(ref, src, hypotheses, transforms))
     torch.testing.assert_close(masked.volume, expected)
     assert torch.equal(masked.view_count, count)
