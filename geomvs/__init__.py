@@ -43,17 +43,21 @@ from geomvs.consistency import (
 )
 from geomvs.cost import (
     CostVolume,
+    VarianceVolume,
     aggregate_views,
     correlation_volume,
     groupwise_correlation,
     max_correlation_weights,
     pairwise_correlation,
     variance_cost,
+    variance_volume,
 )
 from geomvs.fusion import FusedCloud, fuse_depth_maps, fuse_views, iter_fused_views
 from geomvs.hypotheses import (
     cascade_hypotheses,
+    inverse_cascade_hypotheses,
     inverse_depth_hypotheses,
+    per_pixel_hypotheses,
     resize_hypotheses,
     uniform_hypotheses,
     upsample_depth,
@@ -62,6 +66,7 @@ from geomvs.metrics import blendedmvs_metrics, depth_metrics, dtu_scores, fscore
 from geomvs.plane_sweep import PlaneSweepResult, plane_sweep_depth, zncc
 from geomvs.io.ply import write_ply
 from geomvs.regression import entropy, max_probability, mvsnet_confidence, soft_argmin, winner_take_all
+from geomvs.samplers import perturbed_hypotheses, stratified_hypotheses
 from geomvs.view_selection import select_views, view_selection_scores
 from geomvs.warping import (
     WarpChunk,
@@ -107,14 +112,20 @@ __all__ = [
     "zncc",
     "write_ply",
     "CostVolume",
+    "VarianceVolume",
     "aggregate_views",
     "correlation_volume",
     "groupwise_correlation",
     "max_correlation_weights",
     "pairwise_correlation",
     "variance_cost",
+    "variance_volume",
     "cascade_hypotheses",
+    "inverse_cascade_hypotheses",
     "inverse_depth_hypotheses",
+    "per_pixel_hypotheses",
+    "perturbed_hypotheses",
+    "stratified_hypotheses",
     "resize_hypotheses",
     "uniform_hypotheses",
     "upsample_depth",
