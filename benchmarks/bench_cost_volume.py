@@ -23,18 +23,16 @@ import argparse
 import json
 import math
 import os
-import platform
-import statistics
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 import torch
+from _common import machine_record, measure_interleaved
 from torch.profiler import ProfilerActivity, profile
 
 import geomvs
-from _common import machine_record, measure_interleaved
 
 VIEWS = 5
 # Chunks of 10.5 MB and 21 MB of warped features: below glibc's largest mmap threshold (32 MB), so each chunk

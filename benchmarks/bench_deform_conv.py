@@ -11,12 +11,13 @@ stages of a 512x640 image), against:
 
 It also times (median of 5 runs) the 45 DCN calls of a V = 5, 512x640 TransMVSNet forward (3 per stage
 per view, the last of each stage with 32 / 16 / 8 output channels), to compare with the official
-torchvision CPU kernel, which takes about 33 s for them on the 2-core development machine (quoted, not measured here: torchvision
-is no dependency). Forward + backward is timed for ``ours`` and ``conv2d``.
+torchvision CPU kernel, which takes about 33 s for them on the 2-core development machine (quoted, not
+measured here: torchvision is no dependency). Forward + backward is timed for ``ours`` and ``conv2d``.
 
 Times are medians over ``torch.utils.benchmark`` blocks after warm-up, retaken (up to 8 times, after waiting
-for the machine to go idle) while other processes used more than 10% of the CPUs meanwhile; the peak memory is the peak RSS of a fresh subprocess
-during one call above its RSS before it. Writes ``benchmarks/results/deform_conv.json``::
+for the machine to go idle) while other processes used more than 10% of the CPUs meanwhile; the peak memory
+is the peak RSS of a fresh subprocess during one call above its RSS before it. Writes
+``benchmarks/results/deform_conv.json``::
 
     python benchmarks/bench_deform_conv.py            # about 2 minutes on 2 idle cores
     python benchmarks/bench_deform_conv.py --quick    # smaller sizes, no subprocess memory runs
@@ -98,6 +99,14 @@ def make_call(method, inputs):
     if method == "conv2d":
         return lambda: F.conv2d(x, weight, bias, padding=1)
     raise ValueError(f"method: unknown {method!r}")
+
+
+def backward_calls(x, offset, mask, weight, bias, grad):
+    """The forward + backward statements timed per method, bound to one size's inputs."""
+    return {
+        "ours": lambda: modulated_deform_conv2d(x, offset, mask, weight, bias).backward(grad),
+        "conv2d": lambda: F.conv2d(x, weight, bias, padding=1).backward(grad),
+    }
 
 
 def _cpu_seconds():
@@ -251,10 +260,7 @@ def main():
     for height, width in sizes:
         x, offset, mask, weight, bias = (t.requires_grad_() for t in make_inputs(height, width))
         grad = torch.randn(1, CHANNELS, height, width)
-        calls = {
-            "ours": lambda: modulated_deform_conv2d(x, offset, mask, weight, bias).backward(grad),
-            "conv2d": lambda: F.conv2d(x, weight, bias, padding=1).backward(grad),
-        }
+        calls = backward_calls(x, offset, mask, weight, bias, grad)
         for method, fn in calls.items():
             row = {"method": method, "size": [height, width]}
             record["forward_backward"].append(row | measure(fn, args.threads, args.min_run_time, warmup=1))

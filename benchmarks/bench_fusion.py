@@ -37,7 +37,6 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse  # noqa: E402
 import json  # noqa: E402
-import platform  # noqa: E402
 import statistics  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
@@ -47,9 +46,9 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from _common import machine_record, measure_interleaved  # noqa: E402
 from scipy.ndimage import map_coordinates  # noqa: E402
 
-from _common import machine_record, measure_interleaved  # noqa: E402
 from geomvs.fusion import FusionView, fuse_depth_maps, fuse_views, write_ply  # noqa: E402
 from geomvs.io import read_pfm, write_pfm  # noqa: E402
 from geomvs.synthetic import random_scene, render, ring_cameras  # noqa: E402
@@ -66,12 +65,12 @@ def estimates(depths: torch.Tensor, seed: int = 0) -> tuple[torch.Tensor, torch.
     return noisy.float(), confidence.float()
 
 
-def nearest_pairs(extrinsics: torch.Tensor, num_src: int) -> list[tuple[int, list[int]]]:
+def nearest_pairs(extrinsics: torch.Tensor, num_sources: int) -> list[tuple[int, list[int]]]:
     rot, trans = extrinsics[:, :3, :3], extrinsics[:, :3, 3:]
     centres = -(rot.transpose(1, 2) @ trans)[..., 0]
     dist = torch.cdist(centres, centres)
     dist.fill_diagonal_(float("inf"))
-    order = dist.argsort(dim=1)[:, :num_src]
+    order = dist.argsort(dim=1)[:, :num_sources]
     return [(i, order[i].tolist()) for i in range(len(centres))]
 
 
@@ -206,7 +205,9 @@ def bench_dynamic(num_views: int, height: int, width: int, repeats: int, workdir
         finally:
             torch.set_num_threads(threads)
 
-    timings = measure_interleaved({"geomvs": ours, "geomvs_1_thread": ours_one_thread, "numpy_official": official}, repeats)
+    timings = measure_interleaved(
+        {"geomvs": ours, "geomvs_1_thread": ours_one_thread, "numpy_official": official}, repeats
+    )
     ours_points = np.asarray(read_ply_points(workdir / "geomvs.io.ply"))
     theirs = np.fromfile(
         workdir / "official.ply",
@@ -236,7 +237,7 @@ def _header(path: Path) -> bytes:
 
 
 def read_ply_points(path: Path) -> np.ndarray:
-    """xyz of a geomvs PLY (float x, y, z then uchar r, g, b, a)."""
+    """Xyz of a geomvs PLY (float x, y, z then uchar r, g, b, a)."""
     rows = np.fromfile(path, offset=len(_header(path)), dtype=np.dtype([("p", "<f4", 3), ("c", "u1", 4)]))
     return rows["p"]
 
@@ -292,7 +293,7 @@ def _stream_child(folder: str, method: str, threads: int) -> None:
     )
 
 
-def bench_streamed(num_views: int, height: int, width: int, num_src: int, threads: int, workdir: Path) -> dict:
+def bench_streamed(num_views: int, height: int, width: int, num_sources: int, threads: int, workdir: Path) -> dict:
     rig = ring_cameras(num_views, height=height, width=width)
     rendering = render(random_scene(0), *rig, return_normals=False)
     depths, confidences = estimates(rendering.depths, seed=1)
@@ -306,11 +307,11 @@ def bench_streamed(num_views: int, height: int, width: int, num_src: int, thread
     np.savez(
         folder / "cameras.npz", intrinsics=rig.intrinsics.float().numpy(), extrinsics=rig.extrinsics.float().numpy()
     )
-    pairs = nearest_pairs(rig.extrinsics, num_src)
+    pairs = nearest_pairs(rig.extrinsics, num_sources)
     (folder / "pairs.json").write_text(json.dumps(pairs))
     in_memory_mb = (depths.numel() * 4 * 2 + images.numel()) / 2**20
     out = {
-        "config": {"views": num_views, "src_views": num_src, "H": height, "W": width},
+        "config": {"views": num_views, "src_views": num_sources, "H": height, "W": width},
         "all_views_in_memory_mb": in_memory_mb,
     }
     for method in ("geometric", "dynamic"):

@@ -24,18 +24,16 @@ import argparse
 import json
 import math
 import os
-import platform
-import statistics
 import time
 from pathlib import Path
 
 import kornia
 import torch
 import torch.nn.functional as F
+from _common import machine_record, measure_interleaved
 from kornia.geometry.depth import DepthWarper
 
 import geomvs
-from _common import machine_record, measure_interleaved
 
 FULL_CONFIGS = [
     {"B": 1, "C": 8, "D": 8, "H": 512, "W": 640},

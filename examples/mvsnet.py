@@ -33,7 +33,7 @@ class MVSNet(nn.Module):
                                         nn.Conv3d(channels, 1, 3, 1, 1))
 
     def forward(self, images, cameras, depth_min, depth_max) -> DepthEstimate:
-        """images `(B, V, 3, H, W)`, cameras B x V at H x W, depth range `(B,)` -> depth, confidence `(B, H, W)`."""
+        """Images `(B, V, 3, H, W)`, cameras B x V at H x W, depth range `(B,)` -> depth, confidence `(B, H, W)`."""
         batch, views, _, height, width = images.shape
         features = self.features(images.flatten(0, 1)).unflatten(0, (batch, views))  # (B, V, C, H/4, W/4)
         stage = cameras.scaled(0.25)

@@ -62,9 +62,9 @@ from geomvs.hypotheses import (
     uniform_hypotheses,
     upsample_depth,
 )
+from geomvs.io.ply import write_ply
 from geomvs.metrics import blendedmvs_metrics, depth_metrics, dtu_scores, fscore
 from geomvs.plane_sweep import PlaneSweepResult, plane_sweep_depth, zncc
-from geomvs.io.ply import write_ply
 from geomvs.regression import entropy, max_probability, mvsnet_confidence, soft_argmin, winner_take_all
 from geomvs.samplers import perturbed_hypotheses, stratified_hypotheses
 from geomvs.view_selection import select_views, view_selection_scores

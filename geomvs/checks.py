@@ -6,7 +6,7 @@ batch size of the features and of the cameras is reported with both shapes.
 
 from __future__ import annotations
 
-from typing import Mapping
+from collections.abc import Mapping
 
 import torch
 

@@ -20,8 +20,8 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 
-from geomvs.checks import check_finite, check_shapes
 from geomvs.cameras import pixel_transform, projection_matrix
+from geomvs.checks import check_finite, check_shapes
 from geomvs.precision import full_precision
 
 __all__ = [

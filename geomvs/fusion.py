@@ -15,14 +15,15 @@ Colours: float images in ``[0, 1]`` are scaled by 255 and rounded (the official 
 
 from __future__ import annotations
 
-from typing import Callable, Iterator, Literal, NamedTuple, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from typing import Literal, NamedTuple
 
 import numpy as np
 import torch
 
 from geomvs._optional import progress_bar
-from geomvs.checks import check_shapes
 from geomvs.cameras import unproject
+from geomvs.checks import check_shapes
 from geomvs.consistency import FilteredDepth, dynamic_consistency, filter_depth
 from geomvs.io.ply import write_ply
 from geomvs.precision import at_least_float32

@@ -30,8 +30,9 @@ Use :func:`full_precision` on a function whose every floating result is geometry
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable, Iterator
 from contextlib import ExitStack, contextmanager
-from typing import Callable, Iterator, TypeVar
+from typing import TypeVar
 
 import torch
 

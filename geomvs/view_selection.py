@@ -15,7 +15,7 @@ entries of a ``pair.txt``.
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -112,32 +112,32 @@ def view_selection_scores(
     return upper + upper.T
 
 
-def select_views(scores: np.ndarray | torch.Tensor, *, num_src: int = 10) -> list[ViewPair]:
+def select_views(scores: np.ndarray | torch.Tensor, *, num_sources: int = 10) -> list[ViewPair]:
     """Pick each view's best source views, as entries for :func:`geomvs.io.write_pair_txt`.
 
     Only views with a positive score are kept (never the reference itself), at most
-    ``num_src`` of them, sorted by score descending; ties go to the lower view id.
+    ``num_sources`` of them, sorted by score descending; ties go to the lower view id.
 
     Args:
         scores: shape `(V, V)`: pairwise scores, row = reference view.
-        num_src: the largest number of source views per reference view.
+        num_sources: the largest number of source views per reference view.
 
     Returns:
         V :class:`ViewPair` entries, reference views 0 to V-1 in order.
 
     Raises:
-        ValueError: for a non-square or non-finite ``scores`` or ``num_src`` < 1.
+        ValueError: for a non-square or non-finite ``scores`` or ``num_sources`` < 1.
     """
     table = _as_float64(scores)
     check_shapes({"scores": (table, "V V")})
     check_finite("scores", table)
-    if isinstance(num_src, bool) or not isinstance(num_src, int) or num_src < 1:
-        raise ValueError(f"num_src: expected a positive integer, got {num_src!r}")
+    if isinstance(num_sources, bool) or not isinstance(num_sources, int) or num_sources < 1:
+        raise ValueError(f"num_sources: expected a positive integer, got {num_sources!r}")
     table = table.numpy()
     entries = []
     for ref, row in enumerate(table):
         order = np.argsort(-row, kind="stable")
-        keep = [int(v) for v in order if v != ref and row[v] > 0][:num_src]
+        keep = [int(v) for v in order if v != ref and row[v] > 0][:num_sources]
         entries.append(ViewPair(ref_view=ref, src_views=keep, scores=[float(row[v]) for v in keep]))
     return entries
 

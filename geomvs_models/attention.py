@@ -18,7 +18,7 @@ reference, O(L S) memory) and `softmax_attention` is standard scaled dot-product
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 import torch.nn.functional as F

@@ -20,6 +20,7 @@ class ConvBnReLU3d(nn.Module):
         self.bn = nn.BatchNorm3d(out_channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``relu(bn(conv(x)))``: `(B, in_channels, D, H, W)` to `(B, out_channels, D', H', W')`."""
         # In place: BatchNorm's backward needs its input, not its output, so this saves a volume.
         return self.bn(self.conv(x)).relu_()
 
@@ -35,6 +36,7 @@ class DeconvBnReLU3d(nn.Module):
         self.bn = nn.BatchNorm3d(out_channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``relu(bn(deconv(x)))``: `(B, in_channels, D, H, W)` to `(B, out_channels, 2D, 2H, 2W)`."""
         # In place: BatchNorm's backward needs its input, not its output, so this saves a volume.
         return self.bn(self.conv(x)).relu_()
 
@@ -66,6 +68,7 @@ class CostRegNet(nn.Module):
         self.prob = nn.Conv3d(c, 1, 3, stride=1, padding=1, bias=False)
 
     def forward(self, volume: torch.Tensor) -> torch.Tensor:
+        """Logits `(B, 1, D, H, W)` for a volume `(B, in_channels, D, H, W)`."""
         conv0 = self.conv0(volume)
         conv2 = self.conv2(self.conv1(conv0))
         conv4 = self.conv4(self.conv3(conv2))
@@ -92,5 +95,6 @@ class PixelwiseNet(nn.Module):
         self.conv2 = nn.Conv3d(8, 1, kernel_size=1, stride=1, padding=0)
 
     def forward(self, similarity: torch.Tensor) -> torch.Tensor:
+        """View weight `(B, H, W)` in (0, 1) for a similarity volume `(B, D, H, W)`."""
         logits = self.conv2(self.conv1(self.conv0(similarity[:, None])))[:, 0]
         return torch.sigmoid(logits).amax(dim=1)

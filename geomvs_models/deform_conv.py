@@ -291,7 +291,9 @@ def modulated_deform_conv2d(
         mask: shape `(B, K, Ho, Wo)`: modulation of each tap's sample (a sigmoid output in DCNv2).
         weight: shape `(O, C, kh, kw)`: kernel, ``K = kh * kw``.
         bias: shape `(O,)` or None.
-        stride, padding, dilation: as in ``F.conv2d`` (an int or a (y, x) pair).
+        stride: as in ``F.conv2d`` (an int or a (y, x) pair).
+        padding: as in ``F.conv2d`` (an int or a (y, x) pair).
+        dilation: as in ``F.conv2d`` (an int or a (y, x) pair).
         chunk_rows: output rows processed at a time (None: about 8 MB of sampled values per chunk).
             Bounds the temporaries; the result does not depend on it beyond float rounding.
 
@@ -427,6 +429,7 @@ class DeformConv2d(nn.Module):
         )
 
     def extra_repr(self) -> str:
+        """The module's repr arguments: channels, kernel size, stride, padding, dilation and bias."""
         out_ch, in_ch, kh, kw = self.weight.shape
         return (
             f"{in_ch}, {out_ch}, kernel_size={(kh, kw)}, stride={self.stride}, padding={self.padding}, "

@@ -217,8 +217,10 @@ class FMTWithPathway(nn.Module):
 
 
 def _residual(x: torch.Tensor, update: torch.Tensor) -> torch.Tensor:
-    """``x + update`` in the wider of the two dtypes: under autocast the layers give bfloat16 / float16
-    updates, and the residual stream stays float32 (rounding it at every layer loses the features).
+    """``x + update`` in the wider of the two dtypes.
+
+    Under autocast the layers give bfloat16 / float16 updates, and the residual stream stays float32
+    (rounding it at every layer loses the features).
 
     ``update`` is a fresh layer output that its backward does not need, so an equal dtype adds in place.
     """

@@ -57,7 +57,8 @@ def _train(args: argparse.Namespace) -> int:
     overrides = {
         "data": args.data, "scans": args.list, "out": args.out, "epochs": args.epochs,
         "batch_size": args.batch_size, "nviews": args.nviews, "crop_size": tuple(args.crop) if args.crop else None,
-        "lr": args.lr, "weight_decay": args.weight_decay, "milestones": tuple(args.milestones) if args.milestones else None,
+        "lr": args.lr, "weight_decay": args.weight_decay,
+        "milestones": tuple(args.milestones) if args.milestones else None,
         "milestone_steps": tuple(args.milestone_steps) if args.milestone_steps else None,
         "warmup_steps": args.warmup_steps,
         "stage_weights": tuple(args.stage_weights) if args.stage_weights else None, "focal_gamma": args.focal_gamma,
@@ -101,7 +102,8 @@ def _add_train(commands) -> argparse.ArgumentParser:
     train.add_argument("--lr", type=float, help="learning rate (default: 1e-3)")
     train.add_argument("--weight-decay", type=float, help="Adam weight decay (default: 1e-4)")
     train.add_argument("--milestones", type=int, nargs="+", help="epochs halving the lr (default: 6 8 12)")
-    train.add_argument("--milestone-steps", type=int, nargs="+", help="also halve the lr at these steps (default: none)")
+    train.add_argument("--milestone-steps", type=int, nargs="+",
+                       help="also halve the lr at these steps (default: none)")
     train.add_argument("--warmup-steps", type=int, help="linear lr warm-up from 1/3 over N steps (default: 500)")
     train.add_argument("--stage-weights", type=float, nargs=3, help="loss weight per stage (default: 1 1 1)")
     train.add_argument("--focal-gamma", type=float, help="focal loss gamma (default: 0, cross entropy)")

@@ -21,8 +21,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from geomvs.checks import check_shapes
 from geomvs.cameras import MultiViewCameras
+from geomvs.checks import check_shapes
 from geomvs.cost import correlation_volume
 from geomvs.hypotheses import cascade_hypotheses, resize_hypotheses, uniform_hypotheses, upsample_depth
 from geomvs.precision import autocast_disabled
@@ -76,7 +76,9 @@ class TransMVSNetConfig:
             if len(getattr(self, name)) != stages:
                 raise ValueError(f"{name}: expected {stages} values (one per stage), got {getattr(self, name)}")
         if any(d < 2 or d % 8 for d in self.num_depths):
-            raise ValueError(f"num_depths: expected multiples of 8 (the 3D U-Net halves D three times), got {self.num_depths}")
+            raise ValueError(
+                f"num_depths: expected multiples of 8 (the 3D U-Net halves D three times), got {self.num_depths}"
+            )
         if self.view_weighting not in ("learned", "max"):
             raise ValueError(f"view_weighting: expected 'learned' or 'max', got {self.view_weighting!r}")
 
@@ -108,10 +110,12 @@ class TransMVSNetOutput(NamedTuple):
 
     @property
     def depth(self) -> torch.Tensor:
+        """The finest stage's winner-take-all depth, `(B, h, w)`."""
         return self.stages[-1].depth
 
     @property
     def confidence(self) -> torch.Tensor:
+        """The finest stage's maximum probability, `(B, h, w)`."""
         return self.stages[-1].confidence
 
     def as_official_dict(self) -> dict:
@@ -149,8 +153,11 @@ class DepthNet(nn.Module):
         view_weights: torch.Tensor | None,
         depth_chunk: int | None,
     ) -> StageOutput:
-        """features `(B, V, C, h, w)`, cameras at (h, w), hypotheses `(B, D, h, w)`; view_weights
-        `(B, S, h, w)` to reuse, or None to compute them."""
+        """One stage's :class:`StageOutput`, from the regularised correlation volume over ``hypotheses``.
+
+        Features `(B, V, C, h, w)`, cameras at (h, w), hypotheses `(B, D, h, w)`; view_weights
+        `(B, S, h, w)` to reuse, or None to compute them.
+        """
         if view_weights is None:
             view_weights = self.pixel_wise_net if self.view_weighting == "learned" else "max"
         transforms = cameras.pixel_transforms()[:, 1:]
@@ -279,7 +286,9 @@ class TransMVSNet(nn.Module):
             # 3. hypotheses: uniform at stage 1, then around the previous depth upsampled to the image size
             # and resized to this stage, as the official code orders it.
             if depth is None:
-                hypotheses = uniform_hypotheses(depth_min, depth_max, num_depths, height=stage_height, width=stage_width)
+                hypotheses = uniform_hypotheses(
+                    depth_min, depth_max, num_depths, height=stage_height, width=stage_width
+                )
             else:
                 previous = depth.detach() if config.detach_depth else depth
                 previous = upsample_depth(previous, height, width)

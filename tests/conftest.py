@@ -103,9 +103,11 @@ def autocast(request) -> tuple[str, torch.dtype]:
 
 @pytest.fixture
 def dtu_cameras():
-    """Factory ``dtu_cameras(views=3, height=512, width=640, device="cpu")``: float32 cameras of DTU's
-    magnitudes (about 600 mm away, focal 2.25 x width) at a size whose pixel coordinates bfloat16 cannot
-    hold (above 256 its spacing is 2 px and more)."""
+    """Factory ``dtu_cameras(views=3, height=512, width=640, device="cpu")``: float32 cameras.
+
+    They have DTU's magnitudes (about 600 mm away, focal 2.25 x width), at a size whose pixel coordinates
+    bfloat16 cannot hold (above 256 its spacing is 2 px and more).
+    """
     from geomvs.synthetic import ring_cameras
 
     def make(views: int = 3, height: int = 512, width: int = 640, *, device: str = "cpu") -> MultiViewCameras:

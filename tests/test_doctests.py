@@ -22,8 +22,10 @@ def _module_names() -> list[str]:
 
 
 def _doctests(module) -> list[doctest.DocTest]:
-    """The module's doctests, including those of decorated functions (``functools.wraps`` wrappers live in
-    another module's globals, where doctest's own finder skips them)."""
+    """The module's doctests, including those of decorated functions.
+
+    ``functools.wraps`` wrappers live in another module's globals, where doctest's own finder skips them.
+    """
     finder = doctest.DocTestFinder(exclude_empty=True)
     tests = finder.find(module, module.__name__, globs=dict(vars(module)))
     seen = {test.name for test in tests}

@@ -26,8 +26,8 @@ def test_import_geomvs_loads_neither_models_nor_optional_packages():
     ("blocked", "call", "extra"),
     [
         ("trimesh", "from geomvs.io import write_ply; write_ply('x.ply', __import__('numpy').zeros((1, 3)))", "io"),
-        ("scipy", "from geomvs.metrics import dtu_scores; import numpy as np; dtu_scores(np.zeros((2, 3)), np.zeros((2, 3)))",
-         "eval"),
+        ("scipy", "import numpy as np; from geomvs.metrics import fscore; fscore(np.ones((2, 3)), np.ones((2, 3)), "
+         "threshold=1.0)", "eval"),
         ("imageio", "import geomvs.data", "io"),
         ("skimage", "import geomvs.synthetic; geomvs.synthetic.random_scene(0)", "synthetic"),
     ],

@@ -155,8 +155,11 @@ def _demo_methods(requested: list[str] | None, registry: Registry) -> list[str]:
 
 
 class _SharedFlags:
-    """A parser through which several estimators add their flags: a flag another one added already is shared
-    (``demo --checkpoint`` for every learned method), not an argparse conflict."""
+    """A parser through which several estimators add their flags.
+
+    A flag another one added already is shared (``demo --checkpoint`` for every learned method), not an
+    argparse conflict.
+    """
 
     def __init__(self, group):
         self._group = group
@@ -169,8 +172,10 @@ class _SharedFlags:
 
 
 def _chosen(argv: list[str] | None, registry: Registry) -> tuple[str | None, list[str]]:
-    """The sub-command and the estimators named on the command line, read before the full parse so that only
-    their flags are added."""
+    """The sub-command and the estimators named on the command line.
+
+    Read before the full parse, so that only the flags of those estimators are added.
+    """
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("command", nargs="?")
     pre.add_argument("--estimator", default="plane-sweep")

@@ -15,24 +15,25 @@ from __future__ import annotations
 import json
 import logging
 import time
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Mapping, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 import torch
 
 from geomvs._optional import progress_bar
 from geomvs.apps.estimators import Estimator, plane_sweep_estimator
+from geomvs.apps.visualize import colorize, render_points, save_png
 from geomvs.cameras import MultiViewCameras, depth_to_points, project
 from geomvs.fusion import fuse_depth_maps
-from geomvs.io.ply import write_ply
 from geomvs.io import ViewPair, write_pair_txt, write_pfm
-from geomvs.view_selection import select_views, view_selection_scores
 from geomvs.io.atomic import atomic_write_bytes
+from geomvs.io.ply import write_ply
 from geomvs.metrics import depth_metrics, dtu_scores
 from geomvs.synthetic import random_scene, render, ring_cameras
-from geomvs.apps.visualize import colorize, render_points, save_png
+from geomvs.view_selection import select_views, view_selection_scores
 
 __all__ = ["DemoConfig", "run_demo", "sparse_view_pairs"]
 
@@ -52,7 +53,9 @@ class DemoConfig:
     min_views: int = 2
 
 
-def sparse_view_pairs(depths: torch.Tensor, cameras: MultiViewCameras, *, num_src: int, stride: int = 8) -> list[ViewPair]:
+def sparse_view_pairs(
+    depths: torch.Tensor, cameras: MultiViewCameras, *, num_sources: int, stride: int = 8
+) -> list[ViewPair]:
     """MVSNet's view selection from a sparse point set, as a structure-from-motion model would give.
 
     Points are every ``stride``-th pixel of each view's depth map; a point counts as seen by a view when
@@ -61,7 +64,7 @@ def sparse_view_pairs(depths: torch.Tensor, cameras: MultiViewCameras, *, num_sr
     Args:
         depths: shape `(V, H, W)`: depth maps (0 = no surface).
         cameras: batch 1, V views.
-        num_src: source views kept per reference.
+        num_sources: source views kept per reference.
         stride: pixel stride of the sparse points.
 
     Returns:
@@ -79,7 +82,7 @@ def sparse_view_pairs(depths: torch.Tensor, cameras: MultiViewCameras, *, num_sr
     seen = depths[torch.arange(views)[:, None], v.clamp(0, height - 1), u.clamp(0, width - 1)]
     visible = inside & ((seen - z).abs() < 0.01 * z)
     scores = view_selection_scores(points.numpy(), visible.T.numpy(), cameras.centers()[0].numpy())
-    return select_views(scores, num_src=num_src)
+    return select_views(scores, num_sources=num_sources)
 
 
 def run_demo(
@@ -107,7 +110,9 @@ def run_demo(
         The scores (also written to ``scores.json``): ``{"methods": {name: {"depth", "point_cloud",
         "fused_points", "seconds"}}, "config", "depth_interval_mm", "seconds"}``.
     """
-    methods = dict(methods) if methods is not None else {"plane-sweep": plane_sweep_estimator(num_depths=config.num_depths)}
+    methods = (
+        dict(methods) if methods is not None else {"plane-sweep": plane_sweep_estimator(num_depths=config.num_depths)}
+    )
     if not methods:
         raise ValueError("methods: expected at least one depth estimator, got none")
     out = Path(out_dir)
@@ -118,7 +123,7 @@ def run_demo(
     rig = ring_cameras(config.num_views, height=config.height, width=config.width, seed=config.seed)
     rendering = render(scene, rig.intrinsics, rig.extrinsics, rig.height, rig.width, dtype=torch.float64)
     cameras = MultiViewCameras(rig.intrinsics[None], rig.extrinsics[None], rig.height, rig.width)
-    pairs = sparse_view_pairs(rendering.depths, cameras, num_src=config.num_sources)
+    pairs = sparse_view_pairs(rendering.depths, cameras, num_sources=config.num_sources)
     write_pair_txt(out / "pair.txt", pairs)
     covered = rendering.depths[rendering.mask]
     depth_min = float(covered.min()) * 0.95

@@ -67,7 +67,7 @@ class DepthEstimate(NamedTuple):
 class Estimator(Protocol):
     """The depth-estimator interface (see the module docstring)."""
 
-    def __call__(
+    def __call__(  # noqa: D102 (the class docstring is the interface)
         self, images: torch.Tensor, cameras: MultiViewCameras, depth_min: torch.Tensor, depth_max: torch.Tensor
     ) -> DepthEstimate: ...
 
@@ -142,7 +142,9 @@ class Registry:
         self.estimators[name] = spec
         return spec
 
-    def add_command(self, name: str, add_parser: Callable[[argparse._SubParsersAction], argparse.ArgumentParser]) -> None:
+    def add_command(
+        self, name: str, add_parser: Callable[[argparse._SubParsersAction], argparse.ArgumentParser]
+    ) -> None:
         """Register a command (see :class:`CommandSpec`).
 
         Raises:

@@ -18,20 +18,20 @@ estimator.
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import torch
 
 from geomvs._optional import progress_bar, require
 from geomvs.apps.estimators import Estimator
+from geomvs.apps.visualize import colorize, save_png
 from geomvs.cameras import MultiViewCameras
 from geomvs.fusion import FusedCloud, FusionView, fuse_views
 from geomvs.io import ViewPair, read_cam_txt, read_pair_txt, read_pfm, write_cam_txt, write_pair_txt, write_pfm
 from geomvs.io.atomic import atomic_write_bytes
 from geomvs.io.ply import write_ply
-from geomvs.apps.visualize import colorize, save_png
 
 iio = require("imageio.v3", extra="io", purpose="reading and writing images")
 

@@ -38,8 +38,9 @@ from __future__ import annotations
 import io
 import math
 import os
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Iterator, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -47,8 +48,8 @@ import torch
 from geomvs._optional import require
 from geomvs.cameras import camera_centers, crop_intrinsics
 from geomvs.io import write_cam_txt, write_pair_txt
-from geomvs.view_selection import select_views, view_selection_scores
 from geomvs.io.atomic import atomic_write_bytes
+from geomvs.view_selection import select_views, view_selection_scores
 
 _pil = require("PIL.Image", extra="io", purpose="reading the image sizes of COLMAP models")
 Image, UnidentifiedImageError = _pil, _pil.UnidentifiedImageError
@@ -243,7 +244,7 @@ def colmap_to_mvsnet(
     out_dir: str | os.PathLike,
     *,
     num_depths: int = 192,
-    num_src: int = 10,
+    num_sources: int = 10,
     half_pixel: bool = True,
     depth_percentiles: tuple[float, float] = (1.0, 99.0),
     depth_margins: tuple[float, float] = (0.75, 1.25),
@@ -258,7 +259,7 @@ def colmap_to_mvsnet(
             its ``images`` folder).
         out_dir: the scene folder to write (created if needed).
         num_depths: the ``num_depths`` of every depth line.
-        num_src: the most source views per reference view in ``pair.txt``.
+        num_sources: the most source views per reference view in ``pair.txt``.
         half_pixel: convert the principal point to integer pixel centres (see :func:`colmap_intrinsics`).
         depth_percentiles: ``(p_lo, p_hi)`` in ``[0, 100]``: the robust nearest and farthest sparse depth.
         depth_margins: ``(m_lo, m_hi)``: factors applied to them (see the module docstring).
@@ -274,8 +275,8 @@ def colmap_to_mvsnet(
     """
     if isinstance(num_depths, bool) or not isinstance(num_depths, int) or num_depths < 2:
         raise ValueError(f"num_depths: expected an integer >= 2, got {num_depths!r}")
-    if isinstance(num_src, bool) or not isinstance(num_src, int) or num_src < 1:
-        raise ValueError(f"num_src: expected a positive integer, got {num_src!r}")
+    if isinstance(num_sources, bool) or not isinstance(num_sources, int) or num_sources < 1:
+        raise ValueError(f"num_sources: expected a positive integer, got {num_sources!r}")
     p_lo, p_hi = (float(p) for p in depth_percentiles)
     if not 0.0 <= p_lo <= p_hi <= 100.0:
         raise ValueError(f"depth_percentiles: expected 0 <= p_lo <= p_hi <= 100, got {tuple(depth_percentiles)}")
@@ -304,7 +305,7 @@ def colmap_to_mvsnet(
     counts = np.bincount(points.track_point, minlength=len(points.xyz))
     visibility = np.split(track_view[by_point], np.cumsum(counts)[:-1]) if len(points.xyz) else []
     scores = view_selection_scores(points.xyz, visibility, camera_centers(torch.as_tensor(extrinsics)))
-    pairs = select_views(scores, num_src=num_src)
+    pairs = select_views(scores, num_sources=num_sources)
 
     by_view = np.argsort(track_view, kind="stable")
     per_view = np.split(points.track_point[by_view], np.cumsum(np.bincount(track_view, minlength=len(views)))[:-1])

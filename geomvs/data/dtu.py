@@ -19,16 +19,17 @@ from __future__ import annotations
 
 import logging
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import NamedTuple, Sequence
+from typing import NamedTuple
 
 import numpy as np
 import torch
 from torch.utils.data import Dataset
 
 from geomvs.data.common import (
-    check_sampling_options,
     _require_file,
+    check_sampling_options,
     depth_hypotheses,
     make_sample,
     read_image,

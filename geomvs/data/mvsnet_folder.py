@@ -16,8 +16,9 @@ from __future__ import annotations
 
 import logging
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import NamedTuple, Sequence
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -25,8 +26,8 @@ from torch.utils.data import Dataset
 
 from geomvs.cameras import scale_intrinsics
 from geomvs.data.common import (
-    check_sampling_options,
     _require_file,
+    check_sampling_options,
     depth_hypotheses,
     fit_size,
     make_sample,

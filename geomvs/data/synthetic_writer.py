@@ -34,8 +34,9 @@ from __future__ import annotations
 
 import io
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import NamedTuple, Sequence
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -44,10 +45,10 @@ from geomvs._optional import require
 from geomvs.cameras import camera_centers, crop_intrinsics, depth_to_points, scale_intrinsics
 from geomvs.data.dtu import dtu_crop_offsets
 from geomvs.io import write_cam_txt, write_pair_txt, write_pfm
-from geomvs.view_selection import select_views, view_selection_scores
 from geomvs.io.atomic import atomic_write_bytes
 from geomvs.io.ply import write_ply
 from geomvs.synthetic import Plane, Scene, random_scene, render, ring_cameras
+from geomvs.view_selection import select_views, view_selection_scores
 
 iio = require("imageio.v3", extra="synthetic", purpose="writing synthetic data sets")
 scipy_io = require("scipy.io", extra="synthetic", purpose="writing DTU observation masks")
@@ -225,7 +226,7 @@ def write_synthetic_dtu(
     test_light: int = 3,
     ndepths: int = 192,
     interval_scale: float = 1.06,
-    num_src: int = 10,
+    num_sources: int = 10,
     num_points: int = 1_000_000,
     obs_mask_resolution: float = 10.0,
     checker_share: float = 0.1,
@@ -256,7 +257,7 @@ def write_synthetic_dtu(
         test_light: the lighting of the testing images.
         ndepths: hypotheses the depth lines are made for.
         interval_scale: the training loader's interval scale the training depth line allows for.
-        num_src: source views per reference in the pair files.
+        num_sources: source views per reference in the pair files.
         num_points: surface samples drawn per scan (uniform over the area, with the large planes cut
             to the part the cameras see); those seen by a view form the ground truth.
         obs_mask_resolution: voxel size (mm) of the observation mask.
@@ -330,7 +331,7 @@ def write_synthetic_dtu(
             atomic_write_bytes(raw_folder / f"depth_visual_{view:04d}.png", _png(_depth_visual(depths[view])))
             atomic_write_bytes(image_folder / f"{view:08d}.jpg", _jpeg(test_images[view]))
             write_cam_txt(cam_folder / f"{view:08d}_cam.txt", ext_np[view], k_raw_np[view], [lo, interval, ndepths, hi])
-        write_pair_txt(test_root / name / "pair.txt", select_views(scan_scores, num_src=num_src))
+        write_pair_txt(test_root / name / "pair.txt", select_views(scan_scores, num_sources=num_sources))
         for light in range(int(num_lights)):
             rect = render(scene, k_train, extrinsics, train_h, train_w, light=light, return_normals=False)
             for view, pixels in enumerate(_to_uint8(rect.images)):
@@ -345,7 +346,7 @@ def write_synthetic_dtu(
     k_stage1 = scale_intrinsics(k_train, 0.25).numpy()
     for view in range(num_views):
         write_cam_txt(cams / f"{view:08d}_cam.txt", ext_np[view], k_stage1[view], [lo, train_interval])
-    write_pair_txt(train_root / "Cameras" / "pair.txt", select_views(scores, num_src=num_src))
+    write_pair_txt(train_root / "Cameras" / "pair.txt", select_views(scores, num_sources=num_sources))
     lists.mkdir(parents=True, exist_ok=True)
     listing = ("\n".join(names) + "\n").encode("ascii")
     atomic_write_bytes(lists / "train.txt", listing)

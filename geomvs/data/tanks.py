@@ -10,8 +10,8 @@ Layout (``root`` is e.g. ``TankandTemples/intermediate``)::
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Mapping, Sequence
 
 import numpy as np
 import torch

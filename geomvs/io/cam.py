@@ -24,7 +24,8 @@ from __future__ import annotations
 
 import math
 import os
-from typing import NamedTuple, Sequence
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -140,6 +141,7 @@ def write_cam_txt(
     the same float64 values; ``depth_num`` is written as an integer.
 
     Args:
+        path: destination; its folder must exist.
         extrinsic: shape `(4, 4)`: world-to-camera transform.
         intrinsic: shape `(3, 3)`: pinhole K in pixels.
         depth_values: 2 to 4 numbers: ``depth_min depth_interval [depth_num [depth_max]]``

@@ -14,7 +14,8 @@ from __future__ import annotations
 import math
 import operator
 import os
-from typing import NamedTuple, Sequence
+from collections.abc import Sequence
+from typing import NamedTuple
 
 from geomvs.io.atomic import atomic_write_bytes
 
@@ -114,6 +115,7 @@ def write_pair_txt(
     float64 values.
 
     Args:
+        path: destination; its folder must exist.
         pairs: per reference view, in the order to write: ``(ref_view, src_views, scores)``
             (a :class:`ViewPair` or any 3-sequence), with as many scores as source views.
 

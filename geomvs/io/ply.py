@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
 from geomvs._optional import require
 from geomvs.io.atomic import atomic_write_bytes
 

@@ -76,7 +76,7 @@ def nearest_distances(
 
 
 def _kd_tree(points: np.ndarray):
-    """scipy's ``cKDTree`` of ``points`` `(N, 3)`, imported on first use (``geomvs[eval]``)."""
+    """Scipy's ``cKDTree`` of ``points`` `(N, 3)`, imported on first use (``geomvs[eval]``)."""
     spatial = require("scipy.spatial", extra="eval", purpose="nearest neighbours of point clouds")
     return spatial.cKDTree(points)
 
@@ -119,7 +119,7 @@ class ObservationMask:
         object.__setattr__(self, "resolution", _as_positive("resolution", self.resolution))
 
     @classmethod
-    def from_mat(cls, path: str | PathLike) -> "ObservationMask":
+    def from_mat(cls, path: str | PathLike) -> ObservationMask:
         """Read a DTU ``ObsMask{scan}_10.mat`` file (variables ``ObsMask``, ``BB``, ``Res``).
 
         Raises:

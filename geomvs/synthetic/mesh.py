@@ -47,13 +47,16 @@ class MeshObject(Primitive):
 
     @property
     def area(self) -> float:
+        """Total surface area of the mesh in mm^2."""
         return float(self.mesh.area)
 
     @property
     def bounding_sphere(self):
+        """``(centre (3,), radius)`` of the sphere around the (padded) bounding box of the mesh."""
         return self._bounds_box.bounding_sphere
 
     def intersect(self, origins, directions):
+        """First hit ``t`` `(N,)` (``inf`` on a miss) and hit triangle ``face`` `(N,)` for rays `(3, N)`."""
         num = directions.shape[1]
         t = np.full(num, np.inf)
         face = np.zeros(num, dtype=np.int64)
@@ -72,9 +75,11 @@ class MeshObject(Primitive):
         return t, face
 
     def normals(self, points, face):
+        """Face normals `(3, N)` of the hit triangles ``face`` `(N,)`."""
         return np.asarray(self.mesh.face_normals[face], dtype=np.float64).T
 
     def texture_coords(self, points, normals, face):
+        """Planar: one ``(uv (N, 2), None)`` entry; triplanar: three ``(uv (N, 2), weight (N,))`` entries."""
         if self.mapping == "planar":
             a = self.axis
             return [(np.stack([points[(a + 1) % 3], points[(a + 2) % 3]], axis=1) / self.tile, None)]
@@ -85,6 +90,7 @@ class MeshObject(Primitive):
         ]
 
     def sample_surface(self, count, rng):
+        """``count`` points drawn uniformly over the mesh (area-weighted triangles), shape `(count, 3)`."""
         areas = self.mesh.area_faces
         tri = rng.choice(len(areas), size=count, p=areas / areas.sum())
         r1 = np.sqrt(rng.random((count, 1)))

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from geomvs.checks import check_finite, check_shapes
+
 from .scene import Scene
 
 __all__ = ["Rendering", "pixel_rays", "render", "depth_range"]

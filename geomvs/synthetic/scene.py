@@ -11,13 +11,14 @@ z-depth directly. Units are millimetres; textures repeat every ``tile`` millimet
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 import torch
 
 from geomvs.checks import check_shapes
+
 from .textures import Texture, constant_texture
 
 __all__ = ["T_MIN", "Primitive", "Plane", "Sphere", "Box", "Lighting", "Scene"]
@@ -153,13 +154,16 @@ class Plane(Primitive):
 
     @property
     def area(self) -> float:
+        """Area ``4 * hu * hv`` of the rectangle in mm^2."""
         return float(4.0 * self.half_size[0] * self.half_size[1])
 
     @property
     def bounding_sphere(self):
+        """``(centre (3,), radius)``: the centre and the half-diagonal ``|half_size|``."""
         return self.centre, float(np.linalg.norm(self.half_size))
 
     def intersect(self, origins, directions):
+        """First hit ``t`` `(N,)` (``inf`` on a miss) and ``face`` `(N,)` (all 0) for rays `(3, N)`."""
         rel_o = origins - (self.centre if np.ndim(origins) == 1 else self.centre[:, None])
         denom = _dot(self.normal, directions)
         # Rays parallel to the plane give t = +-inf or NaN, which fail the tests below.
@@ -171,14 +175,17 @@ class Plane(Primitive):
         return np.where(hit, t, np.inf), np.zeros(directions.shape[1], dtype=np.int64)
 
     def normals(self, points, face):
+        """The plane normal ``axis_u x axis_v`` repeated for every point: shape `(3, N)`."""
         return np.repeat(self.normal[:, None], points.shape[1], axis=1)
 
     def texture_coords(self, points, normals, face):
+        """One ``(uv (N, 2), None)`` entry: in-plane coordinates from the corner, in tiles."""
         rel = points - self.centre[:, None]
         uv = np.stack([_dot(self.axis_u, rel) + self.half_size[0], _dot(self.axis_v, rel) + self.half_size[1]], axis=1)
         return [(uv / self.tile, None)]
 
     def sample_surface(self, count, rng):
+        """``count`` points drawn uniformly over the rectangle, shape `(count, 3)`."""
         ab = (rng.random((count, 2)) * 2.0 - 1.0) * self.half_size
         return self.centre + ab[:, :1] * self.axis_u + ab[:, 1:] * self.axis_v
 
@@ -206,17 +213,21 @@ class Sphere(Primitive):
 
     @property
     def area(self) -> float:
+        """Surface area ``4 * pi * r^2`` in mm^2."""
         return float(4.0 * np.pi * self.radius**2)
 
     @property
     def bounding_sphere(self):
+        """``(centre (3,), radius)``: the sphere itself."""
         return self.centre, self.radius
 
     @property
     def uv_per_mm(self) -> float:
+        """Texture-coordinate units per millimetre along a meridian: ``repeats[1] / (pi * r)``."""
         return self.repeats[1] / (np.pi * self.radius)
 
     def intersect(self, origins, directions):
+        """Nearest hit ``t > T_MIN`` `(N,)` (``inf`` on a miss) and ``face`` `(N,)` (all 0) for rays `(3, N)`."""
         oc = origins - (self.centre if np.ndim(origins) == 1 else self.centre[:, None])
         a = _dot(directions, directions)
         half_b = _dot(oc, directions)
@@ -234,16 +245,19 @@ class Sphere(Primitive):
         return np.where(disc >= 0, t, np.inf), np.zeros(directions.shape[1], dtype=np.int64)
 
     def normals(self, points, face):
+        """Outward unit normals `(3, N)` at points `(3, N)` on the sphere."""
         rel = points - self.centre[:, None]
         return rel / np.sqrt(_dot(rel, rel))
 
     def texture_coords(self, points, normals, face):
+        """One ``(uv (N, 2), None)`` entry: azimuth and polar angle scaled by the repeat counts."""
         theta = np.arccos(np.clip(normals[2], -1.0, 1.0))
         phi = np.arctan2(normals[1], normals[0])
         uv = np.stack([phi / (2.0 * np.pi) * self.repeats[0], theta / np.pi * self.repeats[1]], axis=1)
         return [(uv, None)]
 
     def sample_surface(self, count, rng):
+        """``count`` points drawn uniformly over the sphere, shape `(count, 3)`."""
         dirs = rng.standard_normal((count, 3))
         return self.centre + self.radius * dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
 
@@ -270,14 +284,17 @@ class Box(Primitive):
 
     @property
     def area(self) -> float:
+        """Surface area ``8 * (hx * hy + hy * hz + hz * hx)`` in mm^2."""
         hx, hy, hz = self.half_size
         return float(8.0 * (hx * hy + hy * hz + hz * hx))
 
     @property
     def bounding_sphere(self):
+        """``(centre (3,), radius)``: the centre and the half-diagonal ``|half_size|``."""
         return self.centre, float(np.linalg.norm(self.half_size))
 
     def intersect(self, origins, directions):
+        """Slab-test hit ``t`` `(N,)` (``inf`` on a miss) and ``face`` `(N,)` in ``0..5`` for rays `(3, N)`."""
         local_o = _to_local(self.rotation, origins - (self.centre if np.ndim(origins) == 1 else self.centre[:, None]))
         local_d = _to_local(self.rotation, directions)
         near = np.full(directions.shape[1], -np.inf)
@@ -307,9 +324,11 @@ class Box(Primitive):
         return t, 2 * axis + positive_side.astype(np.int64)
 
     def normals(self, points, face):
+        """Outward unit normals `(3, N)` of the hit faces `(N,)` in world coordinates."""
         return self.rotation[:, _FACE_AXIS[face]] * _FACE_SIGN[face]
 
     def texture_coords(self, points, normals, face):
+        """One ``(uv (N, 2), None)`` entry: the two in-face local coordinates from the corner, in tiles."""
         local = _to_local(self.rotation, points - self.centre[:, None]) + self.half_size[:, None]
         axis = _FACE_AXIS[face]
         uv = np.stack([np.choose((axis + 1) % 3, local), np.choose((axis + 2) % 3, local)], axis=1)
@@ -320,6 +339,7 @@ class Box(Primitive):
         return np.array([4.0 * h[(a + 1) % 3] * h[(a + 2) % 3] for a in _FACE_AXIS])
 
     def sample_surface(self, count, rng):
+        """``count`` points drawn uniformly over the six faces (area-weighted), shape `(count, 3)`."""
         areas = self._face_areas()
         face = rng.choice(6, size=count, p=areas / areas.sum())
         local = (rng.random((count, 3)) * 2.0 - 1.0) * self.half_size

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -82,7 +82,7 @@ class Texture:
 
     @property
     def image(self) -> np.ndarray:
-        """shape `(S, S, 3)`: the finest level."""
+        """Shape `(S, S, 3)`: the finest level."""
         return self._levels[0]
 
     @property
@@ -159,11 +159,11 @@ def _check_size(size: int) -> int:
 
 @functools.lru_cache(maxsize=32)
 def _load_sample(name: str, size: int) -> np.ndarray:
-    skimage = require("skimage", extra="synthetic", purpose="the sample-image textures of synthetic scenes")
-    import skimage.data
-    import skimage.transform
+    purpose = "the sample-image textures of synthetic scenes"
+    sk_data = require("skimage.data", extra="synthetic", purpose=purpose)
+    sk_transform = require("skimage.transform", extra="synthetic", purpose=purpose)
 
-    image = np.asarray(getattr(skimage.data, name)())
+    image = np.asarray(getattr(sk_data, name)())
     image = image.astype(np.float64) / (255.0 if image.dtype == np.uint8 else max(float(image.max()), 1.0))
     if image.ndim == 2:
         image = np.repeat(image[:, :, None], 3, axis=2)
@@ -172,7 +172,7 @@ def _load_sample(name: str, size: int) -> np.ndarray:
     top = (image.shape[0] - side) // 2
     left = (image.shape[1] - side) // 2
     image = image[top:top + side, left:left + side]
-    image = skimage.transform.resize(image, (size, size), order=1, anti_aliasing=True, mode="reflect")
+    image = sk_transform.resize(image, (size, size), order=1, anti_aliasing=True, mode="reflect")
     image = np.clip(image, 0.0, 1.0)
     image.setflags(write=False)
     return image

@@ -20,7 +20,7 @@ from geomvs.consistency import (
 from geomvs.synthetic import pixel_rays, random_scene, render, ring_cameras
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _scene(num_views: int, height: int, width: int, seed: int = 0):
     """Exact float64 depth maps of a random synthetic scene seen by a ring of cameras."""
     rig = ring_cameras(num_views, height=height, width=width, seed=seed)
@@ -209,8 +209,11 @@ def test_gradcheck():
 
 
 def _covisibility(scene, depths, k, e, ref, src):
-    """Per reference pixel: seen un-occluded inside the source image, and whether the source's bilinear
-    footprint (its four pixels) lies on the same object as the point."""
+    """Per reference pixel: seen un-occluded inside the source image, and whether on the same object.
+
+    The second tells whether the source's bilinear footprint (its four pixels) lies on the same object as
+    the point.
+    """
     h, w = depths.shape[1:]
     points = depth_to_points(depths[ref][None], k[ref][None], e[ref][None]).reshape(-1, 3)
     xy, z = project(points[None], k[src][None], e[src][None])

@@ -13,7 +13,7 @@ from geomvs.synthetic import Scene, Sphere, random_scene, render, ring_cameras
 RADIUS = 100.0
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _sphere(num_views: int, height: int, width: int, dtype=torch.float64):
     """Exact depth maps and images of a sphere of radius RADIUS at the origin, nothing behind it."""
     rig = ring_cameras(num_views, height=height, width=width)
@@ -21,7 +21,7 @@ def _sphere(num_views: int, height: int, width: int, dtype=torch.float64):
     return rendering.depths, rendering.images, rig.intrinsics.to(dtype), rig.extrinsics.to(dtype)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _room(num_views: int, height: int, width: int):
     rig = ring_cameras(num_views, height=height, width=width)
     rendering = render(random_scene(1), *rig, return_normals=False, dtype=torch.float64)

@@ -42,7 +42,9 @@ def test_zncc_is_one_for_affine_copies_and_bounded():
     torch.manual_seed(1)
     ref = torch.rand(1, 1, 10, 12, dtype=torch.float64)
     warped = (0.5 * ref + 0.2)[:, :, None]
-    torch.testing.assert_close(zncc(ref, warped, window=5), torch.ones(1, 1, 10, 12, dtype=torch.float64), atol=1e-4, rtol=0)
+    torch.testing.assert_close(
+        zncc(ref, warped, window=5), torch.ones(1, 1, 10, 12, dtype=torch.float64), atol=1e-4, rtol=0
+    )
     score = zncc(ref, torch.rand(1, 1, 4, 10, 12, dtype=torch.float64), window=5)
     assert score.abs().max() <= 1 + 1e-9
 
@@ -80,7 +82,11 @@ def test_plane_sweep_recovers_a_textured_plane(textured_wall):
     assert (error <= interval).float().mean() > 0.95
     # A wrong depth range cannot explain the images as well: the matching score drops.
     wrong = plane_sweep_depth(
-        views.images[None].float(), cameras.to(torch.float32), torch.tensor([far * 1.5]), torch.tensor([far * 2.0]), num_depths=16
+        views.images[None].float(),
+        cameras.to(torch.float32),
+        torch.tensor([far * 1.5]),
+        torch.tensor([far * 2.0]),
+        num_depths=16,
     )
     assert wrong.score.amax(1)[0][inner].mean() < result.score.amax(1)[0][inner].mean() - 0.2
 

@@ -115,31 +115,31 @@ def test_scores_reject(points, visibility, centres, kwargs, message):
         view_selection_scores(points, visibility, centres, **kwargs)
 
 
-def _naive_select(scores, num_src):
+def _naive_select(scores, num_sources):
     out = []
     for ref in range(len(scores)):
         candidates = [(-scores[ref][v], v) for v in range(len(scores)) if v != ref and scores[ref][v] > 0]
-        chosen = sorted(candidates)[:num_src]
+        chosen = sorted(candidates)[:num_sources]
         out.append((ref, [v for _, v in chosen], [-s for s, _ in chosen]))
     return out
 
 
-@pytest.mark.parametrize("num_views,num_src", [(1, 10), (3, 1), (6, 3), (12, 10)])
-def test_select_views_matches_naive(num_views, num_src):
+@pytest.mark.parametrize("num_views,num_sources", [(1, 10), (3, 1), (6, 3), (12, 10)])
+def test_select_views_matches_naive(num_views, num_sources):
     rng = np.random.default_rng(num_views)
     scores = rng.integers(0, 4, (num_views, num_views)).astype(float)  # many ties and zeros
     scores = scores + scores.T
     np.fill_diagonal(scores, 7.0)  # the reference itself must never be picked
-    got = select_views(scores, num_src=num_src)
+    got = select_views(scores, num_sources=num_sources)
     assert len(got) == num_views and all(isinstance(e, ViewPair) for e in got)
-    assert [tuple(e) for e in got] == _naive_select(scores.tolist(), num_src)
+    assert [tuple(e) for e in got] == _naive_select(scores.tolist(), num_sources)
     for entry in got:
-        assert len(entry.src_views) <= num_src and entry.ref_view not in entry.src_views
+        assert len(entry.src_views) <= num_sources and entry.ref_view not in entry.src_views
 
 
 def test_select_views_example():
     scores = np.array([[0.0, 2.0, 5.0, 0.0], [2.0, 0.0, 1.0, 1.0], [5.0, 1.0, 0.0, -3.0], [0.0, 1.0, -3.0, 0.0]])
-    got = select_views(torch.from_numpy(scores), num_src=2)
+    got = select_views(torch.from_numpy(scores), num_sources=2)
     assert got == [
         ViewPair(0, [2, 1], [5.0, 2.0]),
         ViewPair(1, [0, 2], [2.0, 1.0]),
@@ -150,22 +150,22 @@ def test_select_views_example():
 
 def test_scores_to_pair_file(tmp_path):
     points, visible, centres = _scene(80, 7, seed=9)
-    pairs = select_views(view_selection_scores(points, visible, centres), num_src=4)
+    pairs = select_views(view_selection_scores(points, visible, centres), num_sources=4)
     path = tmp_path / "pair.txt"
     write_pair_txt(path, pairs)
     assert read_pair_txt(path) == pairs
 
 
 @pytest.mark.parametrize(
-    "scores,num_src,message",
+    "scores,num_sources,message",
     [
         (np.zeros((2, 3)), 1, r"scores: dimension V is 3"),
         (np.zeros(3), 1, r"scores: expected 2 dims"),
         (np.full((2, 2), np.inf), 1, r"scores: expected finite"),
-        (np.zeros((2, 2)), 0, r"num_src: expected a positive integer"),
-        (np.zeros((2, 2)), 2.5, r"num_src: expected a positive integer"),
+        (np.zeros((2, 2)), 0, r"num_sources: expected a positive integer"),
+        (np.zeros((2, 2)), 2.5, r"num_sources: expected a positive integer"),
     ],
 )
-def test_select_views_reject(scores, num_src, message):
+def test_select_views_reject(scores, num_sources, message):
     with pytest.raises(ValueError, match=message):
-        select_views(scores, num_src=num_src)
+        select_views(scores, num_sources=num_sources)

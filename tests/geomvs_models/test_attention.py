@@ -23,10 +23,10 @@ from geomvs_models.attention import (
 LINEAR = [linear_attention, linear_attention_einsum, linear_attention_dense]
 
 
-def _qkv(n, l, s, h, d, dv=None, *, dtype=torch.float64, scale=1.0, seed=0):
+def _qkv(n, length, s, h, d, dv=None, *, dtype=torch.float64, scale=1.0, seed=0):
     g = torch.Generator().manual_seed(seed)
     dv = d if dv is None else dv
-    q = torch.randn(n, l, h, d, generator=g, dtype=dtype) * scale
+    q = torch.randn(n, length, h, d, generator=g, dtype=dtype) * scale
     k = torch.randn(n, s, h, d, generator=g, dtype=dtype) * scale
     v = torch.randn(n, s, h, dv, generator=g, dtype=dtype)
     return q, k, v
@@ -34,10 +34,10 @@ def _qkv(n, l, s, h, d, dv=None, *, dtype=torch.float64, scale=1.0, seed=0):
 
 def _naive_linear(q, k, v, eps=1e-6):
     """Loop over every batch element, query and head; the formula spelled out."""
-    n, l, h, _ = q.shape
-    out = torch.zeros(n, l, h, v.shape[-1], dtype=q.dtype)
+    n, length, h, _ = q.shape
+    out = torch.zeros(n, length, h, v.shape[-1], dtype=q.dtype)
     for b in range(n):
-        for i in range(l):
+        for i in range(length):
             for j in range(h):
                 phi_q = F.elu(q[b, i, j]) + 1  # [D]
                 phi_k = F.elu(k[b, :, j]) + 1  # [S, D]
@@ -47,8 +47,8 @@ def _naive_linear(q, k, v, eps=1e-6):
 
 
 def _naive_softmax(q, k, v):
-    n, l, h, d = q.shape
-    out = torch.zeros(n, l, h, v.shape[-1], dtype=q.dtype)
+    n, length, h, d = q.shape
+    out = torch.zeros(n, length, h, v.shape[-1], dtype=q.dtype)
     for b in range(n):
         for j in range(h):
             w = torch.softmax(q[b, :, j] @ k[b, :, j].T / math.sqrt(d), dim=-1)  # [L, S]
@@ -80,11 +80,11 @@ def test_elu_feature_map_gradcheck():
 
 
 @pytest.mark.parametrize("name", sorted(ATTENTIONS))
-@pytest.mark.parametrize("n,l,s,h,d,dv", [(1, 5, 7, 8, 4, 4), (3, 1, 9, 2, 3, 5), (2, 11, 1, 1, 6, 2)])
-def test_cardinality(name, n, l, s, h, d, dv):
-    q, k, v = _qkv(n, l, s, h, d, dv, dtype=torch.float32)
+@pytest.mark.parametrize("n,length,s,h,d,dv", [(1, 5, 7, 8, 4, 4), (3, 1, 9, 2, 3, 5), (2, 11, 1, 1, 6, 2)])
+def test_cardinality(name, n, length, s, h, d, dv):
+    q, k, v = _qkv(n, length, s, h, d, dv, dtype=torch.float32)
     out = ATTENTIONS[name](q, k, v)
-    assert out.shape == (n, l, h, dv)
+    assert out.shape == (n, length, h, dv)
     assert out.dtype == torch.float32
     assert bool(torch.isfinite(out).all())
 
@@ -107,9 +107,9 @@ def test_shape_errors(fn):
 # --- equivalences ------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("n,l,s,h,d,dv", [(2, 13, 17, 8, 4, 4), (1, 6, 29, 3, 5, 2)])
-def test_linear_matches_dense_reference_float64(n, l, s, h, d, dv):
-    q, k, v = _qkv(n, l, s, h, d, dv, scale=2.0)
+@pytest.mark.parametrize("n,length,s,h,d,dv", [(2, 13, 17, 8, 4, 4), (1, 6, 29, 3, 5, 2)])
+def test_linear_matches_dense_reference_float64(n, length, s, h, d, dv):
+    q, k, v = _qkv(n, length, s, h, d, dv, scale=2.0)
     ref = linear_attention_dense(q, k, v)
     torch.testing.assert_close(linear_attention(q, k, v), ref, rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(linear_attention_einsum(q, k, v), ref, rtol=1e-12, atol=1e-12)
@@ -248,14 +248,14 @@ def test_attention_layer_keys_and_shapes():
         AttentionLayer(30, 8)
 
 
-@pytest.mark.parametrize("n,l,s", [(1, 6, 6), (3, 4, 9)])
-def test_attention_layer_matches_naive(n, l, s):
+@pytest.mark.parametrize("n,length,s", [(1, 6, 6), (3, 4, 9)])
+def test_attention_layer_matches_naive(n, length, s):
     torch.manual_seed(0)
     layer = AttentionLayer(16, 4).double()
-    x = torch.randn(n, l, 16, dtype=torch.float64)
+    x = torch.randn(n, length, 16, dtype=torch.float64)
     source = torch.randn(n, s, 16, dtype=torch.float64)
     out = layer(x, source)
-    assert out.shape == (n, l, 16)
+    assert out.shape == (n, length, 16)
     torch.testing.assert_close(out, _naive_layer(layer, x, source), rtol=1e-12, atol=1e-12)
 
 

@@ -95,11 +95,11 @@ def test_position_encoding_module():
 # --- encoder layer -----------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("n,l,s", [(1, 5, 5), (2, 4, 7)])
-def test_encoder_layer_formula(n, l, s):
+@pytest.mark.parametrize("n,length,s", [(1, 5, 5), (2, 4, 7)])
+def test_encoder_layer_formula(n, length, s):
     torch.manual_seed(0)
     layer = EncoderLayer(16, 4, d_ff=24).double()
-    x = torch.randn(n, l, 16, dtype=torch.float64)
+    x = torch.randn(n, length, 16, dtype=torch.float64)
     source = torch.randn(n, s, 16, dtype=torch.float64)
     y = F.layer_norm(x + layer.attention(x, source), (16,), layer.norm1.weight, layer.norm1.bias)
     hidden = torch.relu(F.linear(y, layer.linear1.weight, layer.linear1.bias))

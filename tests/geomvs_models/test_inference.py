@@ -5,17 +5,17 @@ from pathlib import Path
 
 import numpy as np
 
-from geomvs.data import write_synthetic_dtu
-from geomvs.io import read_pfm
 from geomvs.apps.cli import main
 from geomvs.apps.pipeline import estimator_inputs
+from geomvs.data import write_synthetic_dtu
+from geomvs.io import read_pfm
 
 CHECKPOINT = Path(__file__).resolve().parents[1] / "data" / "transmvsnet_reference" / "checkpoint.ckpt"
 
 
 def test_transmvsnet_predict_writes_the_official_layout(tmp_path):
     syn = write_synthetic_dtu(tmp_path / "dtu", scans=(1,), num_views=3, train_size=(64, 80), raw_size=(128, 160),
-                              num_src=2, num_points=5000)
+                              num_sources=2, num_points=5000)
     out = tmp_path / "out"
     code = main(["predict", "--layout", "dtu-test", "--data", str(syn.testing_root), "--scans", "scan1",
                  "--nviews", "3", "--out", str(out), "--estimator", "transmvsnet", "--checkpoint", str(CHECKPOINT),
@@ -61,7 +61,7 @@ def test_depth_chunk_bounds_memory_not_the_depth(tmp_path):
 
     assert load_transmvsnet(CHECKPOINT, depth_chunk=3).config.depth_chunk == 3
     syn = write_synthetic_dtu(tmp_path / "dtu", scans=(1,), num_views=3, train_size=(64, 80), raw_size=(128, 160),
-                              num_src=2, num_points=2000)
+                              num_sources=2, num_points=2000)
     batch = default_collate([DTUTestDataset(syn.testing_root, ["scan1"], nviews=3, max_h=64, max_w=96)[0]])
     whole = transmvsnet_estimator(CHECKPOINT)(*estimator_inputs(batch))
     chunked = transmvsnet_estimator(CHECKPOINT, depth_chunk=3)(*estimator_inputs(batch))  # chunks of 3 hypotheses
@@ -79,8 +79,10 @@ def test_predict_refuses_a_bad_depth_chunk(tmp_path):
 
 
 def test_the_depth_search_can_change_at_inference(tmp_path):
-    """``num_depths`` / ``interval_ratios`` override the checkpoint's search, the same weights: stage ``s`` then
-    spans ``num_depths[s] * interval_ratios[s]`` base intervals around the previous stage's depth."""
+    """``num_depths`` / ``interval_ratios`` override the checkpoint's search, the same weights.
+
+    Stage ``s`` then spans ``num_depths[s] * interval_ratios[s]`` base intervals around the previous stage's depth.
+    """
     import torch
     from torch.utils.data import default_collate
 
@@ -88,7 +90,7 @@ def test_the_depth_search_can_change_at_inference(tmp_path):
     from geomvs_models.inference import load_transmvsnet
 
     syn = write_synthetic_dtu(tmp_path / "dtu", scans=(1,), num_views=3, train_size=(64, 80), raw_size=(128, 160),
-                              num_src=2, num_points=2000)
+                              num_sources=2, num_points=2000)
     batch = default_collate([DTUTestDataset(syn.testing_root, ["scan1"], nviews=3, max_h=64, max_w=96)[0]])
     values = batch["depth_values"][0].double()
     base = float(values[-1] - values[0]) / 192
@@ -128,8 +130,11 @@ def test_predict_passes_the_depth_search_on_and_names_bad_values(tmp_path, monke
 
 
 def test_the_estimator_interface_gives_the_official_call_exactly(tmp_path):
-    """``predict`` adapts a loader's sample to ``(images, cameras, depth_min, depth_max)``; TransMVSNet then derives
-    its stage cameras and base interval itself, bit for bit what the official call takes from the sample."""
+    """The estimator interface gives what the official call gives, bit for bit.
+
+    ``predict`` adapts a loader's sample to ``(images, cameras, depth_min, depth_max)``; TransMVSNet then derives
+    its stage cameras and base interval itself, exactly as the official call takes them from the sample.
+    """
     import torch
     from torch.utils.data import default_collate
 
@@ -137,7 +142,7 @@ def test_the_estimator_interface_gives_the_official_call_exactly(tmp_path):
     from geomvs_models.inference import load_transmvsnet, transmvsnet_estimator
 
     syn = write_synthetic_dtu(tmp_path / "dtu", scans=(1,), num_views=3, train_size=(64, 80), raw_size=(128, 160),
-                              num_src=2, num_points=2000)
+                              num_sources=2, num_points=2000)
     batch = default_collate([DTUTestDataset(syn.testing_root, ["scan1"], nviews=3, max_h=64, max_w=96)[0]])
     with torch.inference_mode():
         official = load_transmvsnet(CHECKPOINT)(batch["imgs"], batch["proj_matrices"], batch["depth_values"])

@@ -65,7 +65,7 @@ def test_forward_at_512x640_gives_the_float32_depth(scene, float32_run, mixed_ru
     _, _, (depth_min, depth_max) = scene
     interval = float(depth_max - depth_min) / 192  # the base interval
     (device, _), mixed = mixed_run
-    for full, reduced in zip(float32_run.stages, mixed.stages):
+    for _full, reduced in zip(float32_run.stages, mixed.stages):
         # geometry, hypotheses, costs, regularisation and probabilities are float32 under autocast too
         assert reduced.hypotheses.dtype == reduced.prob_volume.dtype == reduced.depth.dtype == torch.float32
     full, reduced = float32_run.stages[-1], mixed.stages[-1]
@@ -75,7 +75,9 @@ def test_forward_at_512x640_gives_the_float32_depth(scene, float32_run, mixed_ru
     top = full.prob_volume.topk(2, dim=1).values
     clear = (top[:, 0] - top[:, 1]) > 0.5
     within_clear = (error[clear] <= interval).float().mean().item()
-    summary = f"within one interval: {within:.2%} of all pixels, {within_clear:.2%} of the {clear.float().mean():.0%} clear"
+    summary = (
+        f"within one interval: {within:.2%} of all pixels, {within_clear:.2%} of the {clear.float().mean():.0%} clear"
+    )
     assert within >= 0.95, summary
     assert clear.float().mean() > 0.2 and within_clear >= 0.96, summary
 

@@ -78,7 +78,8 @@ def test_plugins_come_from_entry_points_in_name_order(monkeypatch):
     # The learned methods first, the baseline last: the demo's order.
     assert list(registry.estimators) == ["alpha", "zeta", "plane-sweep"]
     assert list(load_registry(plugins=False).estimators) == ["plane-sweep"]
-    assert create_estimator("alpha", value=3.0)(torch.zeros(1, 2, 3, 2, 2), None, None, None).depth.unique().item() == 3.0
+    built = create_estimator("alpha", value=3.0)
+    assert built(torch.zeros(1, 2, 3, 2, 2), None, None, None).depth.unique().item() == 3.0
 
 
 def test_the_command_line_adds_the_chosen_estimator_flags(tmp_path, capsys):

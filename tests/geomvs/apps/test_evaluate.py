@@ -30,7 +30,8 @@ def test_point_cloud_scores_of_a_shifted_grid(tmp_path, capsys):
     code = main(["evaluate", "--pred", str(tmp_path / "pred.ply"), "--gt", str(tmp_path / "gt.ply"),
                  "--downsample", "0", "--fscore", "0.5", "--json", str(tmp_path / "s.json")])
     assert code == 0 and "accuracy 0.3000" in capsys.readouterr().out
-    assert json.loads((tmp_path / "s.json").read_text())["point_cloud"]["dtu"]["overall"] == pytest.approx(0.3, abs=1e-6)
+    scores = json.loads((tmp_path / "s.json").read_text())
+    assert scores["point_cloud"]["dtu"]["overall"] == pytest.approx(0.3, abs=1e-6)
 
 
 def test_depth_folder_pools_maps_of_different_sizes(tmp_path):
@@ -65,7 +66,7 @@ def test_errors_name_the_missing_file(tmp_path):
 
 
 def test_depth_folder_with_a_ground_truth_pattern(tmp_path, capsys):
-    """predict's ``{view:08d}.pfm`` against DTU's ``Depths_raw/depth_map_{view:04d}.pfm``."""
+    """Predict's ``{view:08d}.pfm`` against DTU's ``Depths_raw/depth_map_{view:04d}.pfm``."""
     (tmp_path / "est").mkdir()
     (tmp_path / "gt").mkdir()
     for view, error in ((3, 1.0), (12, 5.0)):
@@ -73,7 +74,9 @@ def test_depth_folder_with_a_ground_truth_pattern(tmp_path, capsys):
         write_pfm(tmp_path / "gt" / f"depth_map_{view:04d}.pfm", gt)
         write_pfm(tmp_path / "est" / f"{view:08d}.pfm", gt + error)
     write_pfm(tmp_path / "gt" / "depth_map_0007.pfm", np.ones((4, 6), np.float32))  # no estimate: not scored
-    result = evaluate_depth_folder(tmp_path / "est", tmp_path / "gt", interval=2.0, gt_pattern="depth_map_{view:04d}.pfm")
+    result = evaluate_depth_folder(
+        tmp_path / "est", tmp_path / "gt", interval=2.0, gt_pattern="depth_map_{view:04d}.pfm"
+    )
     assert result["maps"] == 2
     assert result["depth"]["mae"] == pytest.approx(3.0)
     assert result["depth"]["within_interval"][2.0] == pytest.approx(50.0)

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from geomvs.apps.cli import main
-from geomvs.data import write_synthetic_dtu
 from geomvs.apps.evaluate import evaluate_point_cloud
+from geomvs.data import write_synthetic_dtu
 from geomvs.io import read_cam_txt, read_pair_txt, read_pfm
 
 
@@ -13,7 +13,7 @@ from geomvs.io import read_cam_txt, read_pair_txt, read_pfm
 def synthetic_dtu(tmp_path_factory):
     root = tmp_path_factory.mktemp("dtu")
     return write_synthetic_dtu(root, scans=(1,), num_views=5, train_size=(64, 80), raw_size=(128, 160),
-                               num_src=4, num_points=20000)
+                               num_sources=4, num_points=20000)
 
 
 def test_plane_sweep_predict_fuse_evaluate(synthetic_dtu, tmp_path):

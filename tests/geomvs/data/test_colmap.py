@@ -27,8 +27,8 @@ from geomvs.data.colmap import (
     read_colmap_model,
 )
 from geomvs.io import read_cam_txt, read_pair_txt
-from geomvs.view_selection import select_views, view_selection_scores
 from geomvs.synthetic import random_scene, render, ring_cameras
+from geomvs.view_selection import select_views, view_selection_scores
 
 HEIGHT, WIDTH = 64, 96  # multiples of 32: the loader keeps the size, so K is compared as written
 IMAGE_IDS = [7, 3, 12, 5]  # not in name order: the index must follow the names
@@ -316,19 +316,19 @@ def test_convert_pairs(tmp_path, scene):
     assert pairs[1].src_views[0] in (0, 2) and pairs[2].src_views[0] in (1, 3)
     # The scores are MVSNet's on the visibility the test wrote (views in name order).
     centres = np.stack([-e[:3, :3].T @ e[:3, 3] for e in scene["e"]])
-    expected = select_views(view_selection_scores(scene["points"], scene["seen"], centres), num_src=10)
+    expected = select_views(view_selection_scores(scene["points"], scene["seen"], centres), num_sources=10)
     for got, want in zip(pairs, expected):
         assert got.src_views == want.src_views
         np.testing.assert_allclose(got.scores, want.scores, rtol=1e-9)
 
 
-@pytest.mark.parametrize("views, num_src", [((0, 1, 2, 3), 1), ((0, 1, 2, 3), 2), ((1, 2, 3), 10), ((0, 2), 10)])
-def test_convert_cardinality(tmp_path, scene, views, num_src):
+@pytest.mark.parametrize("views, num_sources", [((0, 1, 2, 3), 1), ((0, 1, 2, 3), 2), ((1, 2, 3), 10), ((0, 2), 10)])
+def test_convert_cardinality(tmp_path, scene, views, num_sources):
     model_dir, image_dir = write_scene_model(tmp_path, scene, views)
-    out = colmap_to_mvsnet(model_dir, image_dir, tmp_path / "scene", num_src=num_src)
+    out = colmap_to_mvsnet(model_dir, image_dir, tmp_path / "scene", num_sources=num_sources)
     pairs = read_pair_txt(out / "pair.txt")
     assert len(pairs) == len(views)
-    assert all(len(p.src_views) == min(num_src, len(views) - 1) for p in pairs)
+    assert all(len(p.src_views) == min(num_sources, len(views) - 1) for p in pairs)
     assert len(list((out / "cams").iterdir())) == len(views)
     for index, v in enumerate(views):
         camera = read_cam_txt(out / "cams" / f"{index:08d}_cam.txt")
@@ -475,7 +475,7 @@ def test_model_without_images(tmp_path):
     "options, message",
     [
         ({"num_depths": 1}, "num_depths: expected an integer >= 2"),
-        ({"num_src": 0}, "num_src: expected a positive integer"),
+        ({"num_sources": 0}, "num_sources: expected a positive integer"),
         ({"depth_percentiles": (99.0, 1.0)}, "depth_percentiles: expected 0 <= p_lo <= p_hi <= 100"),
         ({"depth_margins": (0.0, 1.25)}, "depth_margins: expected finite factors"),
     ],

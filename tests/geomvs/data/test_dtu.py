@@ -50,7 +50,7 @@ class TestDTUTrain:
         # View 1 has one source view, fewer than nviews - 1 = 2: skipped.
         assert len(data) == 2 * 2 * 2
         order = [(m.scan, m.ref_view, m.light) for m in data.metas]
-        assert order == [(s, r, l) for s in ("scan1", "scan2") for r in (0, 2) for l in (0, 1)]
+        assert order == [(s, r, light) for s in ("scan1", "scan2") for r in (0, 2) for light in (0, 1)]
         assert len(DTUTrainDataset(tmp_path, ["scan2"], nviews=2, lights=(1,), crop_size=(8, 16))) == 3
 
     def test_sample_contents(self, tmp_path, files):

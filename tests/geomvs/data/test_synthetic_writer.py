@@ -10,8 +10,8 @@ import scipy.io
 import torch
 import trimesh
 
-from geomvs.cameras import pixel_transform
 from geomvs.apps.cli import main
+from geomvs.cameras import pixel_transform
 from geomvs.data import DTUTestDataset, DTUTrainDataset, write_synthetic_dtu
 from geomvs.io import read_cam_txt, read_pair_txt, read_pfm
 from geomvs.synthetic import render
@@ -25,7 +25,7 @@ RAW = (320, 384)  # multiples of 32: the testing loader keeps the images as they
 def written(tmp_path_factory):
     root = tmp_path_factory.mktemp("synthetic_dtu")
     return write_synthetic_dtu(
-        root, scans=(3,), num_views=4, seed=5, train_size=TRAIN, raw_size=RAW, num_points=20000, num_src=3
+        root, scans=(3,), num_views=4, seed=5, train_size=TRAIN, raw_size=RAW, num_points=20000, num_sources=3
     )
 
 

@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from geomvs.io import PFMImage, read_pfm, read_pfm_with_scale, write_pfm
-from geomvs.io import atomic
+from geomvs.io import PFMImage, atomic, read_pfm, read_pfm_with_scale, write_pfm
 
 
 def _image(shape, seed=0):
