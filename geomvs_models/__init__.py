@@ -3,8 +3,9 @@
 Every part is its own module and usable alone: ``deform_conv`` (DCNv2 in PyTorch), ``feature_net``
 (FPN + ARF), ``attention`` / ``fmt`` (linear attention, the Feature Matching Transformer and its
 pathway), ``cost_regularization`` (CostRegNet, the per-pixel view-weight net), ``losses`` (focal
-loss), ``checkpoint`` (official checkpoints), ``transmvsnet`` (the model), ``training`` (the train loop
-with atomic checkpoints and exact resume), ``inference`` (the ``geomvs predict`` estimator).
+loss), ``checkpoint`` (the official state_dict layout), ``transmvsnet`` (the model), ``training`` (the
+train loop, checkpoint files read and written atomically, exact resume), ``inference`` (the
+``geomvs predict`` estimator).
 
 >>> model = TransMVSNet()          # the official DTU configuration
 >>> sorted(model.state_dict())[:1]
@@ -12,13 +13,13 @@ with atomic checkpoints and exact resume), ``inference`` (the ``geomvs predict``
 """
 
 from geomvs_models.attention import ATTENTIONS, linear_attention, linear_attention_einsum, softmax_attention
-from geomvs_models.checkpoint import convert_checkpoint, load_checkpoint
+from geomvs_models.checkpoint import convert_checkpoint
 from geomvs_models.cost_regularization import CostRegNet, PixelwiseNet
 from geomvs_models.deform_conv import DeformConv2d, modulated_deform_conv2d
 from geomvs_models.feature_net import FeatureNet, FeaturePyramid
 from geomvs_models.fmt import FMT, FMTFeatures, FMTWithPathway
 from geomvs_models.losses import focal_loss, transmvsnet_loss
-from geomvs_models.training import TrainConfig, TrainResult, train
+from geomvs_models.training import TrainConfig, TrainResult, load_checkpoint, train
 from geomvs_models.transmvsnet import (
     StageOutput,
     TransMVSNet,

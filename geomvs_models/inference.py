@@ -13,7 +13,7 @@ import torch
 
 from geomvs.cameras import MultiViewCameras
 from geomvs.pipeline import DepthEstimator
-from geomvs_models.checkpoint import read_checkpoint
+from geomvs_models.training.checkpoint import read_checkpoint
 from geomvs_models.transmvsnet import TransMVSNet, TransMVSNetConfig
 
 __all__ = ["SHIPPED_CHECKPOINT", "shipped_checkpoint", "load_transmvsnet", "transmvsnet_estimator",

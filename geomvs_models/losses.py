@@ -7,12 +7,13 @@ which the official release never implemented.
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 
 from geomvs.checks import check_shapes
 from geomvs.precision import full_precision
+from geomvs_models.transmvsnet import StageOutput, TransMVSNetOutput
 
 __all__ = ["focal_loss", "transmvsnet_loss"]
 
@@ -65,7 +66,7 @@ def focal_loss(
 
 
 def transmvsnet_loss(
-    stages: Sequence,
+    stages: TransMVSNetOutput | Sequence[StageOutput],
     depth_gts: Sequence[torch.Tensor],
     masks: Sequence[torch.Tensor],
     *,
@@ -76,8 +77,8 @@ def transmvsnet_loss(
     """Weighted sum over stages of ``entropy_weight * focal_loss``.
 
     Args:
-        stages: per stage an object with ``prob_volume`` `(B, D, h, w)` and ``hypotheses`` `(B, D, h, w)`
-            (a :class:`~geomvs_models.transmvsnet.StageOutput`).
+        stages: the model's output, or its stages coarse to fine; the loss reads each stage's
+            ``prob_volume`` `(B, D, h, w)` and ``hypotheses`` `(B, D, h, w)`.
         depth_gts: per stage `(B, h, w)`.
         masks: per stage `(B, h, w)`.
         stage_weights: one weight per stage (official training script: 1, 1, 1).
@@ -87,13 +88,15 @@ def transmvsnet_loss(
     Returns:
         A scalar tensor.
     """
+    if isinstance(stages, TransMVSNetOutput):
+        stages = stages.stages
     if not (len(stages) == len(depth_gts) == len(masks) == len(stage_weights)):
         raise ValueError(
             f"expected one ground truth, mask and weight per stage, got {len(stages)} stages, "
             f"{len(depth_gts)} depths, {len(masks)} masks, {len(stage_weights)} weights"
         )
     total = 0.0
-    for stage, depth_gt, mask, weight in zip(stages, depth_gts, masks, stage_weights):
+    for stage, depth_gt, mask, weight in zip(stages, depth_gts, masks, stage_weights, strict=True):
         stage_loss = focal_loss(stage.prob_volume, stage.hypotheses, depth_gt, mask, gamma=gamma)
         total = total + weight * entropy_weight * stage_loss
     return total

@@ -1,11 +1,9 @@
 """Focal loss: gamma = 0 is the official cross entropy, gamma = 2 the paper's focal loss."""
 
-from types import SimpleNamespace
-
 import pytest
 import torch
 
-from geomvs_models import focal_loss, transmvsnet_loss
+from geomvs_models import StageOutput, TransMVSNetOutput, focal_loss, transmvsnet_loss
 
 
 def official_entropy_loss(prob_volume, depth_gt, mask, depth_value):
@@ -82,10 +80,14 @@ def test_gradients_flow_to_the_logits(stage):
 def test_transmvsnet_loss_weights_stages(stage):
     logits, hypotheses, depth_gt, mask = stage
     prob = torch.softmax(logits, 1)
-    stages = [SimpleNamespace(prob_volume=prob, hypotheses=hypotheses)] * 3
+    depth = depth_gt.clone()
+    stages = [StageOutput(depth, depth, prob, hypotheses, logits, prob[:, :1])] * 3
     single = focal_loss(prob, hypotheses, depth_gt, mask)
     total = transmvsnet_loss(stages, [depth_gt] * 3, [mask] * 3, stage_weights=(1.0, 0.5, 2.0))
     torch.testing.assert_close(total, 2.0 * 3.5 * single)
+    # the model's output as it comes, or its stages: the same loss
+    torch.testing.assert_close(transmvsnet_loss(TransMVSNetOutput(tuple(stages)), [depth_gt] * 3, [mask] * 3,
+                                                stage_weights=(1.0, 0.5, 2.0)), total)
     with pytest.raises(ValueError, match="per stage"):
         transmvsnet_loss(stages, [depth_gt] * 2, [mask] * 3)
 

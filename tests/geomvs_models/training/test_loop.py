@@ -1,0 +1,96 @@
+"""The training loop: log, checkpoints that load strict, the schedule per step, exact resume.
+
+A resumed run equals an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from geomvs_models import TransMVSNet
+from geomvs_models.cli import main
+from geomvs_models.training import read_log, train
+
+CROP = (64, 64)
+
+
+def test_train_log_checkpoints_and_curve(make_config, tmp_path):
+    result = train(make_config(tmp_path, max_steps=3, save_every_steps=2))
+    assert result.steps == 3
+    entries = read_log(result.log)
+    assert [entry["step"] for entry in entries] == [1, 2, 3]
+    assert all(math.isfinite(entry["loss"]) for entry in entries)
+    # the official warm-up: from a third of the rate, linearly over 500 steps
+    np.testing.assert_allclose([entry["lr"] for entry in entries], [1e-3 * (1 / 3 + 2 / 3 * k / 500) for k in range(3)],
+                               rtol=1e-12)
+    state = torch.load(result.checkpoint, weights_only=True)  # plain types: loadable without pickled code
+    assert set(state) == {"model", "optimizer", "epoch", "step", "rng", "model_config"}
+    assert state["step"] == 3 and set(state["rng"]) == {"torch", "numpy", "python"}
+    TransMVSNet().load_state_dict(state["model"], strict=True)
+    assert result.curve.is_file() and result.curve.stat().st_size > 0
+    assert not [name for name in os.listdir(tmp_path) if name.endswith(".tmp")]
+    umask = os.umask(0)
+    os.umask(umask)
+    assert result.checkpoint.stat().st_mode & 0o777 == 0o666 & ~umask  # as open() would make it
+
+
+def test_epoch_checkpoint_and_schedule(make_config, tmp_path):
+    # 5 samples (5 views x 1 light) in batches of 2: two steps per epoch; lr halves after epoch 1
+    result = train(make_config(tmp_path, epochs=2, batch_size=2, lights=(0,), milestones=(1,), warmup_steps=0))
+    assert result.steps == 4
+    assert (tmp_path / "checkpoint_000000.ckpt").is_file() and (tmp_path / "checkpoint_000001.ckpt").is_file()
+    assert [entry["lr"] for entry in read_log(result.log)] == [1e-3, 1e-3, 5e-4, 5e-4]
+    assert [entry["epoch"] for entry in read_log(result.log)] == [0, 0, 1, 1]
+    state = torch.load(tmp_path / "checkpoint_000000.ckpt", weights_only=True)
+    assert state["epoch"] == 0 and state["step"] == 2
+
+
+def test_resume_with_new_step_milestones_follows_the_new_schedule(make_config, tmp_path):
+    # A run continued with a lower rate from step 2 equals one planned that way from the start.
+    planned = train(make_config(tmp_path / "planned", max_steps=3, warmup_steps=0, milestone_steps=(2,)))
+    train(make_config(tmp_path / "extended", max_steps=2, warmup_steps=0))
+    extended = train(make_config(tmp_path / "extended", max_steps=3, warmup_steps=0, milestone_steps=(2,)),
+                     resume=True)
+    assert [entry["lr"] for entry in read_log(extended.log)] == [1e-3, 1e-3, 5e-4]
+    a = torch.load(planned.checkpoint, weights_only=True)["model"]
+    b = torch.load(extended.checkpoint, weights_only=True)["model"]
+    for key, value in a.items():
+        torch.testing.assert_close(b[key], value, rtol=0, atol=1e-6, msg=key)
+
+
+def test_resume_equals_uninterrupted(make_config, tmp_path):
+    straight = train(make_config(tmp_path / "straight", max_steps=4))
+    train(make_config(tmp_path / "resumed", max_steps=2))
+    with open(tmp_path / "resumed" / "log.jsonl", "a") as log:  # a step logged but never saved: the crash
+        log.write(json.dumps({"step": 3, "epoch": 0, "loss": -1.0, "lr": 1.0}) + "\n")
+    resumed = train(make_config(tmp_path / "resumed", max_steps=4), resume=True)
+    assert resumed.steps == 4
+    a = torch.load(straight.checkpoint, weights_only=False)
+    b = torch.load(resumed.checkpoint, weights_only=False)
+    for key, value in a["model"].items():
+        torch.testing.assert_close(b["model"][key], value, rtol=0, atol=1e-6, msg=key)
+    losses_a = [entry["loss"] for entry in read_log(straight.log)]
+    losses_b = [entry["loss"] for entry in read_log(resumed.log)]
+    assert len(losses_b) == 4
+    np.testing.assert_allclose(losses_b, losses_a, rtol=0, atol=1e-6)
+
+
+def test_cli_train_and_resume(synthetic, tmp_path, capsys):
+    config = tmp_path / "config.json"
+    config.write_text(json.dumps({"lights": [0], "seed": 3, "device": "cpu", "max_steps": 1}))
+    argv = ["train", "--config", str(config), "--data", str(synthetic.training_root), "--list",
+            str(synthetic.train_list), "--out", str(tmp_path / "run"), "--epochs", "1", "--batch-size", "1",
+            "--nviews", "3", "--crop", *map(str, CROP), "--quiet"]
+    assert main(argv) == 0
+    assert main([*argv, "--max-steps", "2", "--resume"]) == 0
+    assert "trained 2 steps" in capsys.readouterr().out
+    assert [entry["step"] for entry in read_log(tmp_path / "run" / "log.jsonl")] == [1, 2]
+    config.write_text(json.dumps({"bogus": 1}))
+    with pytest.raises(SystemExit, match="unknown options"):
+        main(argv)
