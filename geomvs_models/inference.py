@@ -1,4 +1,4 @@
-"""TransMVSNet as a depth estimator (:class:`geomvs.apps.estimators.Estimator`), for ``geomvs predict`` and ``geomvs demo``.
+"""TransMVSNet as a depth estimator (:class:`geomvs.apps.estimators.Estimator`) for ``geomvs predict``, ``demo``.
 
 Without a checkpoint both load the model shipped with this package (:func:`shipped_checkpoint`), trained
 here on procedural scenes; it is not the published DTU model (see ``geomvs_models/weights/MODEL_CARD.md``).
@@ -13,7 +13,7 @@ import torch
 
 from geomvs.apps.estimators import DepthEstimate, Estimator
 from geomvs.cameras import MultiViewCameras
-from geomvs_models.checkpoint import read_checkpoint
+from geomvs_models.training.checkpoint import read_checkpoint
 from geomvs_models.transmvsnet import TransMVSNet, TransMVSNetConfig
 
 __all__ = ["SHIPPED_CHECKPOINT", "shipped_checkpoint", "load_transmvsnet", "transmvsnet_estimator",
