@@ -75,7 +75,7 @@ def _train(args: argparse.Namespace) -> int:
     if missing:
         raise SystemExit(f"geomvs train: give {', '.join('--list' if m == 'scans' else '--' + m for m in missing)}")
     options["progress"] = not args.quiet
-    result = train(TrainConfig(**options), resume=args.resume)
+    result = train(TrainConfig(**options), resume=args.resume, overwrite=args.overwrite)
     print(f"trained {result.steps} steps: {result.checkpoint}, log {result.log}, loss curve {result.curve}")
     return 0
 
@@ -120,6 +120,9 @@ def _add_train(commands) -> argparse.ArgumentParser:
     train.add_argument("--init", help="start from this checkpoint's weights, with a fresh optimiser and "
                        "schedule (fine-tuning; the official --loadckpt); a --resume run ignores it")
     train.add_argument("--resume", action="store_true", help="continue from {out}/last.ckpt")
+    train.add_argument("--overwrite", action="store_true",
+                       help="start afresh in an --out that holds a run, removing its logs and checkpoints (without "
+                       "it, or --resume, such a folder is refused)")
     train.add_argument("--quiet", action="store_true", help="no progress bar")
     train.set_defaults(run=_train)
     return train

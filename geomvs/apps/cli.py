@@ -16,13 +16,14 @@ from pathlib import Path
 
 from geomvs.apps.estimators import Registry, load_registry
 
-__all__ = ["build_parser", "main"]
+__all__ = ["USER_ERRORS", "build_parser", "check_device", "main"]
 
 
 def _demo(args: argparse.Namespace, registry: Registry) -> int:
     from geomvs.apps.demo import DemoConfig, run_demo
 
     config = DemoConfig(**{f.name: getattr(args, f.name) for f in fields(DemoConfig)})
+    check_device(args.device)
     methods = {name: _build(registry, name, args, "demo") for name in _demo_methods(args.methods, registry)}
     scores = run_demo(args.out, config, methods=methods, progress=not args.quiet)
     print(f"\nsynthetic scene {config.seed} ({config.num_views} views, {config.height}x{config.width}, "
@@ -104,6 +105,8 @@ def _synthetic(args: argparse.Namespace) -> int:
 def _dataset(args: argparse.Namespace):
     from geomvs import data
 
+    if args.scans and args.list:
+        raise SystemExit("geomvs predict: give --scans NAME... or --list FILE, not both")
     scans = args.scans if args.scans else args.list
     if not scans:
         raise SystemExit("geomvs predict: give --scans NAME... or --list FILE")
@@ -122,6 +125,7 @@ def _predict(args: argparse.Namespace, registry: Registry) -> int:
 
     if args.device is None:
         args.device = "cuda" if torch.cuda.is_available() else "cpu"
+    check_device(args.device)
     estimator = _build(registry, args.estimator, args, "predict")
     folders = predict_dataset(_dataset(args), estimator, args.out, progress=not args.quiet)
     print(f"wrote depth maps of {len(folders)} scan(s) under {args.out}")
@@ -201,6 +205,8 @@ def build_parser(registry: Registry, argv: list[str] | None = None) -> argparse.
     parser = argparse.ArgumentParser(
         prog="geomvs", description="Multi-view stereo with geomvs: demo, predict, fuse, evaluate, synthetic data"
         + "".join(f", {name}" for name in registry.commands) + ".",
+        epilog="An error ends in one line naming its cause (exit status 2); add --debug anywhere on the command "
+        "line to see the traceback instead.",
     )
     commands = parser.add_subparsers(dest="command", required=True)
 
@@ -320,6 +326,10 @@ def _add_flags(spec, parser) -> None:
 def main(argv: list[str] | None = None, *, registry: Registry | None = None) -> int:
     """The ``geomvs`` command.
 
+    A user's error (a missing or malformed file, a bad option, a full disk, a missing device) ends in one line
+    on stderr naming the command and the cause, and exit status 2; ``--debug`` anywhere on the command line
+    shows the traceback instead. Ctrl-C ends with status 130.
+
     Args:
         argv: arguments (None: ``sys.argv[1:]``).
         registry: estimators and commands (None: :func:`~geomvs.apps.estimators.load_registry`, the built-in
@@ -329,6 +339,58 @@ def main(argv: list[str] | None = None, *, registry: Registry | None = None) -> 
         The exit status.
     """
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    argv = [arg for arg in argv if arg != "--debug"]
     registry = load_registry() if registry is None else registry
     args = build_parser(registry, argv).parse_args(argv)
-    return args.run(args)
+    try:
+        return args.run(args)
+    except KeyboardInterrupt:
+        print(f"geomvs {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except SystemExit as error:
+        if debug or not isinstance(error.code, str):
+            raise
+        print(error.code, file=sys.stderr)
+        return 2
+    except USER_ERRORS as error:
+        if debug:
+            raise
+        print(f"geomvs {args.command}: {_one_line(error)}", file=sys.stderr)
+        return 2
+
+
+USER_ERRORS = (ValueError, OSError, ImportError)
+"""What a user's input or machine can cause: bad values and files (ValueError, and the checks' messages name
+the option or file), files and disks (OSError: missing, unreadable, full), missing extras (ImportError)."""
+
+
+def _one_line(error: BaseException) -> str:
+    """The error's message on one line (an OSError without a message gets its errno text and file)."""
+    text = " ".join(str(error).split())
+    return text or type(error).__name__
+
+
+def check_device(device: str, option: str = "--device") -> str:
+    """``device`` if torch can use it here, else a one-line ``ValueError`` naming the option.
+
+    Args:
+        device: ``"cpu"``, ``"cuda"``, ``"cuda:1"``, ...
+        option: the flag, for the message.
+    """
+    import torch
+
+    try:
+        parsed = torch.device(device)
+    except RuntimeError as error:
+        raise ValueError(f"{option}: expected cpu, cuda or cuda:N, got {device!r}") from error
+    if parsed.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"{option} {device}: CUDA is not available on this machine (torch "
+                             f"{torch.__version__}); use --device cpu")
+        if parsed.index is not None and parsed.index >= torch.cuda.device_count():
+            raise ValueError(f"{option} {device}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+    elif parsed.type != "cpu":
+        raise ValueError(f"{option}: expected cpu, cuda or cuda:N, got {device!r}")
+    return device

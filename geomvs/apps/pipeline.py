@@ -91,7 +91,7 @@ def predict_dataset(
         filename = batch["filename"][0]
         scan = filename.split("/")[0]
         ref = int(batch["view_ids"][0, 0])
-        folder = out / scan
+        folder = _scan_folder(out, scan)
         for sub in ("depth_est", "confidence", "cams", "images", "preview"):
             (folder / sub).mkdir(parents=True, exist_ok=True)
         depth_map, conf_map = depth[0].float().cpu(), confidence[0].float().cpu()
@@ -115,6 +115,14 @@ def predict_dataset(
     for scan, entries in pairs.items():
         write_pair_txt(out / scan / "pair.txt", entries)
     return [out / scan for scan in pairs]
+
+
+def _scan_folder(out: Path, scan: str) -> Path:
+    """``out / scan``, refused unless it is a folder directly under ``out`` (a scan name is a plain name)."""
+    folder = out / scan
+    if scan in ("", ".", "..") or folder.resolve().parent != out.resolve():
+        raise ValueError(f"scan {scan!r}: expected a plain folder name, which would write under {out}")
+    return folder
 
 
 def fuse_scan(scan_dir: str | Path, *, method: str = "geometric", progress: bool = True, **options) -> FusedCloud:

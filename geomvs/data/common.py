@@ -136,6 +136,9 @@ def read_mask_image(path: str | os.PathLike, *, threshold: float = 10.0) -> np.n
 def read_name_list(names: str | os.PathLike | Sequence[str], *, what: str = "scan") -> list[str]:
     """Scan or scene names from a list file (one name per line) or given directly.
 
+    A name is a plain folder name: outputs are written to ``{out}/{name}``, so a separator, ``..`` or an
+    absolute path would put them elsewhere.
+
     Args:
         names: a path to a list file (``str`` or path-like), or a sequence of names (list/tuple).
         what: the kind of name, for messages.
@@ -145,19 +148,29 @@ def read_name_list(names: str | os.PathLike | Sequence[str], *, what: str = "sca
 
     Raises:
         FileNotFoundError: if the list file does not exist.
-        ValueError: if no name is given.
+        ValueError: if no name is given, or a name is not a plain folder name (naming the file and line).
     """
     if isinstance(names, (str, os.PathLike)):
         file = _require_file(Path(names), f"a list file with one {what} name per line")
-        entries = [line.strip() for line in file.read_text(encoding="utf-8-sig").splitlines()]
-        entries = [line for line in entries if line]
+        lines = file.read_text(encoding="utf-8-sig").splitlines()
+        entries = [(number, line.strip()) for number, line in enumerate(lines, start=1) if line.strip()]
         if not entries:
             raise ValueError(f"{file}: expected one {what} name per line, found none")
-        return entries
+        for number, entry in entries:
+            _check_plain_name(entry, f"{file}: line {number}", what)
+        return [entry for _, entry in entries]
     entries = [str(name).strip() for name in names]
     if not entries or not all(entries):
         raise ValueError(f"{what}s: expected a non-empty sequence of non-empty names, got {list(names)!r}")
+    for entry in entries:
+        _check_plain_name(entry, f"{what}s", what)
     return entries
+
+
+def _check_plain_name(name: str, where: str, what: str) -> None:
+    """Refuse a name that is not one plain path component."""
+    if name in (".", "..") or "/" in name or "\\" in name or "\0" in name or os.path.isabs(name):
+        raise ValueError(f"{where}: expected a plain {what} name (no path separators, '.' or '..'), got {name!r}")
 
 
 def fit_size(

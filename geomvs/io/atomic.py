@@ -10,9 +10,14 @@ from __future__ import annotations
 
 import errno
 import os
+import re
 import secrets
+from pathlib import Path
 
-__all__ = ["atomic_write_bytes"]
+__all__ = ["atomic_write_bytes", "remove_stale_temporaries"]
+
+# The temporary name atomic_write_bytes gives ``name``: ``.{name}.{12 hex digits}.tmp``.
+_TEMPORARY = re.compile(r"^\..+\.[0-9a-f]{12}\.tmp$")
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
@@ -51,3 +56,25 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
         except FileNotFoundError:
             pass
         raise
+
+
+def remove_stale_temporaries(folder: str | os.PathLike) -> list[Path]:
+    """Remove the temporary files that interrupted :func:`atomic_write_bytes` calls left in ``folder``.
+
+    A write killed between creating its temporary file and the rename (``kill -9``, a power cut) leaves
+    ``.{name}.{hex}.tmp`` behind; only files of exactly that pattern are removed. Call it when no other
+    process is writing into ``folder``.
+
+    Args:
+        folder: the folder (a missing one has none).
+
+    Returns:
+        The files removed.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    stale = [path for path in sorted(folder.iterdir()) if path.is_file() and _TEMPORARY.match(path.name)]
+    for path in stale:
+        path.unlink(missing_ok=True)
+    return stale

@@ -27,6 +27,23 @@ __all__ = ["read_checkpoint", "load_checkpoint", "load_initial_weights", "save_c
            "write_training_checkpoint", "restore_training_checkpoint"]
 
 
+def _load_safely(path: Path, map_location) -> object:
+    """``torch.load(weights_only=True)``, its refusal as a ``ValueError`` naming the file.
+
+    torch's own message for a file it will not unpickle suggests ``weights_only=False``, which would run
+    whatever code the file holds; this one does not.
+    """
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except OSError:
+        raise  # unreadable: the error names the file already
+    except Exception as error:  # torch raises whatever its parser meets in a file that is no checkpoint
+        reason = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        if "weights_only" in reason or "Weights only load failed" in reason:
+            reason = "it holds objects other than tensors and plain containers, which are not loaded"
+        raise ValueError(f"{path}: not a checkpoint torch can load safely ({reason})") from None
+
+
 def read_checkpoint(
     path: str | Path, *, map_location: str | torch.device = "cpu"
 ) -> tuple[dict[str, torch.Tensor], dict | None]:
@@ -53,7 +70,7 @@ def read_checkpoint(
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: checkpoint not found")
-    payload = torch.load(path, map_location=map_location, weights_only=True)
+    payload = _load_safely(path, map_location)
     config = None
     if isinstance(payload, Mapping) and "model" in payload and isinstance(payload["model"], Mapping):
         config = payload.get("model_config")
@@ -183,7 +200,7 @@ def restore_training_checkpoint(
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no checkpoint to resume from")
-    state = torch.load(path, map_location=map_location, weights_only=True)
+    state = _load_safely(path, map_location)
     model.load_state_dict(state["model"], strict=True)
     optimizer.load_state_dict(state["optimizer"])
     if scaler is not None and "scaler" in state:

@@ -46,7 +46,7 @@ def select_device(device: str | None, world: int, *, precision: str = "fp32") ->
         The device.
 
     Raises:
-        ValueError: ``"fp16"`` on a device other than CUDA.
+        ValueError: ``"fp16"`` on a device other than CUDA, or CUDA asked for where there is none.
     """
     if device is not None:
         chosen = torch.device(device)
@@ -55,6 +55,12 @@ def select_device(device: str | None, world: int, *, precision: str = "fp32") ->
     else:
         chosen = torch.device("cpu")
     if chosen.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"device: {device}: CUDA is not available on this machine; use cpu")
+        if chosen.index is None:
+            # set_device needs an index: each process takes its own GPU under torchrun, else the current one.
+            index = int(os.environ.get("LOCAL_RANK", "0")) if world > 1 else torch.cuda.current_device()
+            chosen = torch.device("cuda", index)
         torch.cuda.set_device(chosen)
     if precision == "fp16" and chosen.type != "cuda":
         raise ValueError(f"precision: fp16 needs a CUDA device (got {chosen}); use bf16 on CPU")

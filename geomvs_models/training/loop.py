@@ -19,6 +19,7 @@ import contextlib
 import logging
 import os
 import random
+import re
 from collections.abc import Iterator
 from pathlib import Path
 from typing import NamedTuple
@@ -29,6 +30,7 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader
 
 from geomvs.data import DTUTrainDataset
+from geomvs.io.atomic import remove_stale_temporaries
 from geomvs_models.training.checkpoint import (
     load_initial_weights,
     restore_training_checkpoint,
@@ -51,7 +53,7 @@ from geomvs_models.training.schedule import learning_rate, set_learning_rate
 from geomvs_models.training.validation import validate
 from geomvs_models.transmvsnet import TransMVSNet
 
-__all__ = ["TrainResult", "train"]
+__all__ = ["TrainResult", "run_files", "train"]
 
 _log = logging.getLogger(__name__)
 
@@ -65,30 +67,60 @@ class TrainResult(NamedTuple):
     curve: Path
 
 
-def train(config: TrainConfig, *, resume: bool = False) -> TrainResult:
+def train(config: TrainConfig, *, resume: bool = False, overwrite: bool = False) -> TrainResult:
     """Train TransMVSNet on a DTU-layout training set; with ``resume``, continue from ``{out}/last.ckpt``.
 
     Under ``torchrun`` (``WORLD_SIZE`` > 1) it joins the process group (or uses one already set up),
-    trains with ``DistributedDataParallel`` and leaves the group as it found it.
+    trains with ``DistributedDataParallel`` and leaves the group as it found it. Temporary files that an
+    interrupted save left in ``out`` are removed first.
 
     Args:
         config: the options.
         resume: restore model, optimiser, gradient scaler, RNG states and step from
             ``{out}/last.ckpt`` and continue exactly where it stopped (log lines of later steps are dropped).
+        overwrite: start afresh in an ``out`` that holds a run, removing that run's files; without it (and
+            without ``resume``) such a folder is refused, so an earlier run is never lost by accident.
 
     Returns:
         The steps done in total and the paths written.
 
     Raises:
         FileNotFoundError: ``resume`` without ``{out}/last.ckpt``; missing data files.
-        ValueError: a data set with fewer samples than one batch per process; ``fp16`` on CPU.
+        ValueError: a data set with fewer samples than one batch per process; ``fp16`` on CPU; ``out`` holding
+            a run without ``resume`` or ``overwrite``; both of them.
     """
+    if resume and overwrite:
+        raise ValueError("resume, overwrite: expected one of them (continue a run, or replace it), got both")
+    lead = int(os.environ.get("RANK", "0")) == 0  # before the process group exists: torchrun's rank
+    earlier = run_files(config.out)
+    if earlier and not resume:
+        if not overwrite:
+            names = ", ".join(path.name for path in earlier[:4]) + (", ..." if len(earlier) > 4 else "")
+            raise ValueError(f"{config.out}: holds a training run ({names}); pass --resume to continue it or "
+                             "--overwrite to replace it")
+        if lead:
+            for path in earlier:
+                path.unlink()
+            _log.info("--overwrite: removed the earlier run's %d file(s) from %s", len(earlier), config.out)
+    if lead:
+        for path in remove_stale_temporaries(config.out):
+            _log.info("removed %s, left by an interrupted save", path)
     world = int(os.environ.get("WORLD_SIZE", "1"))
     device = select_device(config.device, world, precision=config.precision)
     # CUDA has ops without a deterministic kernel (and cuBLAS needs CUBLAS_WORKSPACE_CONFIG): warn there
     with (process_group(world, device, backend=config.backend),
           _deterministic_algorithms(config.deterministic, warn_only=device.type != "cpu")):
         return _Run(config, device).train(resume)
+
+
+def run_files(out: str | os.PathLike) -> list[Path]:
+    """The files of a training run in ``out``: logs, checkpoints and the loss curve (none for a new folder)."""
+    folder = Path(out)
+    if not folder.is_dir():
+        return []
+    names = ("log.jsonl", "val.jsonl", "last.ckpt", "loss_curve.png")
+    return sorted(path for path in folder.iterdir()
+                  if path.is_file() and (path.name in names or re.fullmatch(r"checkpoint_\d+\.ckpt", path.name)))
 
 
 @contextlib.contextmanager

@@ -1,6 +1,7 @@
 """The installed ``geomvs`` command with TransMVSNet as the estimator."""
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -70,12 +71,12 @@ def test_depth_chunk_bounds_memory_not_the_depth(tmp_path):
     assert ((chunked[0] - whole[0]).abs() < 1e-3).float().mean() > 0.999
 
 
-def test_predict_refuses_a_bad_depth_chunk(tmp_path):
-    import pytest
-
-    with pytest.raises(SystemExit, match="--depth-chunk"):
-        main(["predict", "--data", str(tmp_path), "--scans", "x", "--out", str(tmp_path / "o"),
-              "--estimator", "transmvsnet", "--depth-chunk", "0", "--quiet"])
+def test_predict_refuses_a_bad_depth_chunk(tmp_path, capsys):
+    code = main(["predict", "--data", str(tmp_path), "--scans", "x", "--out", str(tmp_path / "o"),
+                 "--estimator", "transmvsnet", "--depth-chunk", "0", "--quiet"])
+    assert code == 2
+    assert capsys.readouterr().err == ("geomvs predict: --estimator transmvsnet: --depth-chunk (depth_chunk): "
+                                       "expected a positive integer, got 0\n")
 
 
 def test_the_depth_search_can_change_at_inference(tmp_path):
@@ -108,7 +109,7 @@ def test_the_depth_search_can_change_at_inference(tmp_path):
                                        rtol=1e-4, atol=1e-3)
 
 
-def test_predict_passes_the_depth_search_on_and_names_bad_values(tmp_path, monkeypatch):
+def test_predict_passes_the_depth_search_on_and_names_bad_values(tmp_path, monkeypatch, capsys):
     import pytest
 
     import geomvs_models.inference as inference
@@ -116,14 +117,15 @@ def test_predict_passes_the_depth_search_on_and_names_bad_values(tmp_path, monke
     seen = {}
     monkeypatch.setattr(inference, "transmvsnet_estimator", lambda **options: seen.update(options))
     common = ["predict", "--data", str(tmp_path), "--scans", "x", "--out", str(tmp_path / "o"), "--quiet"]
-    with pytest.raises(FileNotFoundError):  # past the estimator, at the missing data set
-        main(common + ["--estimator", "transmvsnet", "--stage-depths", "48", "48", "16",
-                       "--interval-ratios", "4", "2", "1"])
+    # past the estimator, at the missing data set
+    assert main(common + ["--estimator", "transmvsnet", "--stage-depths", "48", "48", "16",
+                          "--interval-ratios", "4", "2", "1"]) == 2
+    assert "pair.txt, but the file does not exist" in capsys.readouterr().err
     assert seen["stage_depths"] == [48, 48, 16] and seen["interval_ratios"] == [4.0, 2.0, 1.0]
     monkeypatch.undo()
-    with pytest.raises(SystemExit, match="--stage-depths.*multiples of 8"):
-        main(common + ["--estimator", "transmvsnet", "--checkpoint", str(CHECKPOINT),
-                       "--stage-depths", "48", "30", "8"])
+    assert main(common + ["--estimator", "transmvsnet", "--checkpoint", str(CHECKPOINT),
+                          "--stage-depths", "48", "30", "8"]) == 2
+    assert re.search("--stage-depths.*multiples of 8", capsys.readouterr().err)
     with pytest.raises(SystemExit) as refused:  # not a flag of the plane sweep: argparse's usage error
         main(common + ["--interval-ratios", "4", "2", "1"])
     assert refused.value.code == 2

@@ -35,7 +35,7 @@ def test_demo_writes_every_output_and_sane_scores(tmp_path, capsys):
     assert (out / "ground_truth.ply").is_file()
 
 
-def test_every_method_sees_the_same_inputs(tmp_path):
+def test_every_method_sees_the_same_inputs(tmp_path, capsys):
     """Two methods: the ground truth echoed back scores perfectly, beside the plane sweep."""
     seen = []
 
@@ -59,5 +59,5 @@ def test_every_method_sees_the_same_inputs(tmp_path):
     assert scores["methods"]["plane-sweep"]["depth"]["mae"] > scores["methods"]["oracle"]["depth"]["mae"]
     with pytest.raises(ValueError, match="methods"):
         run_demo(tmp_path, config, methods={})
-    with pytest.raises(SystemExit, match="unknown"):
-        main(["demo", "--out", str(tmp_path / "x"), "--methods", "nope", *TINY])
+    assert main(["demo", "--out", str(tmp_path / "x"), "--methods", "nope", *TINY]) == 2
+    assert "--methods: unknown ['nope']" in capsys.readouterr().err

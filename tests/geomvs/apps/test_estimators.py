@@ -89,10 +89,11 @@ def test_the_command_line_adds_the_chosen_estimator_flags(tmp_path, capsys):
     with pytest.raises(SystemExit) as refused:  # --value belongs to another estimator
         main(common + ["--value", "2"], registry=registry)
     assert refused.value.code == 2 and "unrecognized arguments: --value 2" in capsys.readouterr().err
-    with pytest.raises(FileNotFoundError):  # accepted, then the (missing) data set is read
-        main(common + ["--estimator", "constant", "--value", "2"], registry=registry)
-    with pytest.raises(SystemExit, match="--estimator plane-sweep: num_depths: expected at least 2"):
-        main(common + ["--num-depths", "1"], registry=registry)
+    # accepted, then the (missing) data set is read
+    assert main(common + ["--estimator", "constant", "--value", "2"], registry=registry) == 2
+    assert "pair.txt, but the file does not exist" in capsys.readouterr().err
+    assert main(common + ["--num-depths", "1"], registry=registry) == 2
+    assert "--estimator plane-sweep: num_depths: expected at least 2" in capsys.readouterr().err
     with pytest.raises(SystemExit) as shown:
         main(["predict", "--estimator", "constant", "--help"], registry=registry)
     assert shown.value.code == 0

@@ -61,8 +61,7 @@ def test_errors_name_the_missing_file(tmp_path):
     write_pfm(tmp_path / "gt" / "a.pfm", np.ones((2, 2), np.float32))
     with pytest.raises(FileNotFoundError, match="a.pfm"):
         evaluate_depth_folder(tmp_path / "est", tmp_path / "gt")
-    with pytest.raises(SystemExit):
-        main(["evaluate"])
+    assert main(["evaluate"]) == 2
 
 
 def test_depth_folder_with_a_ground_truth_pattern(tmp_path, capsys):

@@ -38,9 +38,9 @@ def test_plane_sweep_predict_fuse_evaluate(synthetic_dtu, tmp_path):
     assert scores["dtu"]["accuracy"] < 6.0
 
 
-def test_fuse_without_predictions_names_the_folder(tmp_path):
-    with pytest.raises(FileNotFoundError, match="pair.txt"):
-        main(["fuse", "--out", str(tmp_path), "--quiet"])
+def test_fuse_without_predictions_names_the_folder(tmp_path, capsys):
+    assert main(["fuse", "--out", str(tmp_path), "--quiet"]) == 2
+    assert "pair.txt" in capsys.readouterr().err
 
 
 def test_plane_sweep_refuses_a_checkpoint(synthetic_dtu, tmp_path):

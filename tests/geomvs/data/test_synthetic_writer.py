@@ -119,7 +119,7 @@ def test_ground_truth_cloud_and_mask(written):
     assert seen.all()
 
 
-def test_deterministic(tmp_path):
+def test_deterministic(tmp_path, capsys):
     kwargs = dict(scans=(1, 2), num_views=3, seed=1, train_size=(16, 20), num_lights=2, test_light=1, num_points=3000)
     first = write_synthetic_dtu(tmp_path / "a", **kwargs)
     write_synthetic_dtu(tmp_path / "b", **kwargs)
@@ -133,8 +133,8 @@ def test_deterministic(tmp_path):
                  "--train-size", "16", "20", "--lights", "2", "--test-light", "1", "--num-points", "3000"]) == 0
     _, mismatch, errors = filecmp.cmpfiles(tmp_path / "a", tmp_path / "cli", names, shallow=False)
     assert not mismatch and not errors
-    with pytest.raises(SystemExit, match="1-x"):
-        main(["synthetic", "--out", str(tmp_path / "bad"), "--scans", "1-x"])
+    assert main(["synthetic", "--out", str(tmp_path / "bad"), "--scans", "1-x"]) == 2
+    assert "1-x" in capsys.readouterr().err
     other = write_synthetic_dtu(tmp_path / "c", **{**kwargs, "seed": 2})
     assert not torch.equal(other.extrinsics, first.extrinsics)
 

@@ -135,3 +135,33 @@ def test_init_fine_tunes_from_a_checkpoints_weights(synthetic, make_config, tmp_
         train(make_config(tmp_path / "other", max_steps=1, init=first.checkpoint, model={"num_depths": [16, 8, 8]}))
     with pytest.raises(FileNotFoundError, match="missing.ckpt"):
         train(make_config(tmp_path / "other", max_steps=1, init=tmp_path / "missing.ckpt"))
+
+
+@pytest.mark.parametrize("content", [b"random bytes, not a checkpoint", b""])
+def test_a_file_that_is_no_checkpoint_is_named_without_an_unsafe_hint(tmp_path, content):
+    from geomvs_models.training.checkpoint import read_checkpoint
+
+    path = tmp_path / "model.ckpt"
+    path.write_bytes(content)
+    with pytest.raises(ValueError, match=f"{path}: not a checkpoint torch can load safely") as refused:
+        read_checkpoint(path)
+    assert "weights_only=False" not in str(refused.value)
+
+
+def test_a_pickle_with_code_is_refused_and_not_run(tmp_path):
+    from geomvs_models.training.checkpoint import read_checkpoint
+
+    path = tmp_path / "hostile.ckpt"
+    marker = tmp_path / "ran"
+    torch.save({"model": _Hostile(str(marker))}, path)
+    with pytest.raises(ValueError, match="holds objects other than tensors") as refused:
+        read_checkpoint(path)
+    assert not marker.exists() and "weights_only=False" not in str(refused.value)
+
+
+class _Hostile:
+    def __init__(self, marker: str):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))

@@ -150,3 +150,27 @@ def test_two_gloo_processes_average_gradients_and_resume_exactly(two_rank_data, 
     logs = [read_log(tmp_path / run / "log.jsonl") for run in ("straight", "resumed")]
     assert [entry["step"] for entry in logs[0]] == [1, 2]  # rank 0 alone writes
     assert [entry["loss"] for entry in logs[1]] == pytest.approx([entry["loss"] for entry in logs[0]], abs=1e-6)
+
+
+@pytest.mark.parametrize(("device", "world", "local_rank", "expected"),
+                         [("cuda", 1, None, 0), ("cuda", 2, "1", 1), ("cuda:1", 1, None, 1)])
+def test_a_cuda_device_without_an_index_gets_one(monkeypatch, device, world, local_rank, expected):
+    """``--device cuda`` names no index, which ``torch.cuda.set_device`` needs (simulated: no GPU here)."""
+    from geomvs_models.training import distributed
+
+    chosen_by_torch = []
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "current_device", lambda: 0)
+    monkeypatch.setattr(torch.cuda, "set_device", chosen_by_torch.append)
+    if local_rank is not None:
+        monkeypatch.setenv("LOCAL_RANK", local_rank)
+    chosen = distributed.select_device(device, world)
+    assert chosen == torch.device("cuda", expected) and chosen_by_torch == [chosen]
+
+
+def test_cuda_where_there_is_none_is_one_message(monkeypatch):
+    from geomvs_models.training import distributed
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(ValueError, match="device: cuda: CUDA is not available on this machine"):
+        distributed.select_device("cuda", 1)

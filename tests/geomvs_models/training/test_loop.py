@@ -10,7 +10,6 @@ import math
 import os
 
 import numpy as np
-import pytest
 import torch
 
 from geomvs.apps.cli import main
@@ -92,5 +91,49 @@ def test_cli_train_and_resume(synthetic, tmp_path, capsys):
     assert "trained 2 steps" in capsys.readouterr().out
     assert [entry["step"] for entry in read_log(tmp_path / "run" / "log.jsonl")] == [1, 2]
     config.write_text(json.dumps({"bogus": 1}))
-    with pytest.raises(SystemExit, match="unknown options"):
-        main(argv)
+    assert main(argv) == 2
+    assert "unknown options" in capsys.readouterr().err
+
+
+def _files(folder):
+    return {path.name: path.read_bytes() for path in sorted(folder.iterdir()) if path.is_file()}
+
+
+def test_a_folder_holding_a_run_is_refused_unless_resume_or_overwrite(make_config, tmp_path, capsys):
+    """The lost-run case: a fresh ``train`` into a run's folder replaced its log and last.ckpt."""
+    import pytest
+
+    train(make_config(tmp_path, max_steps=2))
+    before = _files(tmp_path)
+    with pytest.raises(ValueError, match=f"{tmp_path}: holds a training run .*--resume.*--overwrite"):
+        train(make_config(tmp_path, max_steps=1))
+    with pytest.raises(ValueError, match="resume, overwrite: expected one of them"):
+        train(make_config(tmp_path, max_steps=3), resume=True, overwrite=True)
+    assert _files(tmp_path) == before
+    (tmp_path / "checkpoint_000007.ckpt").write_bytes(before["last.ckpt"])  # an epoch checkpoint of that run
+    replaced = train(make_config(tmp_path, max_steps=1), overwrite=True)
+    assert [entry["step"] for entry in read_log(replaced.log)] == [1]
+    assert not (tmp_path / "checkpoint_000007.ckpt").exists()  # nothing of the earlier run is left to mix in
+
+
+def test_the_command_line_refuses_it_in_one_line(synthetic, tmp_path, capsys):
+    argv = ["train", "--data", str(synthetic.training_root), "--list", str(synthetic.train_list),
+            "--out", str(tmp_path), "--nviews", "3", "--crop", *map(str, CROP), "--max-steps", "1", "--quiet"]
+    assert main(argv) == 0
+    before = _files(tmp_path)
+    capsys.readouterr()
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"geomvs train: {tmp_path}: holds a training run") and err.count("\n") == 1
+    assert _files(tmp_path) == before
+    assert main([*argv, "--overwrite"]) == 0
+
+
+def test_an_interrupted_save_leaves_nothing_behind_after_the_next_start(make_config, tmp_path):
+    train(make_config(tmp_path, max_steps=1))
+    stale = tmp_path / ".last.ckpt.0123456789ab.tmp"  # the atomic writer's temporary, as a kill -9 leaves it
+    stale.write_bytes(b"half a checkpoint")
+    kept = tmp_path / "notes.tmp"  # not the writer's pattern: not ours to remove
+    kept.write_text("mine")
+    train(make_config(tmp_path, max_steps=2), resume=True)
+    assert not stale.exists() and kept.read_text() == "mine"
