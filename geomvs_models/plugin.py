@@ -40,6 +40,7 @@ def _train(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from geomvs_models.training import TrainConfig, train
+    from geomvs_models.training.run_options import RUN_OPTIONS, read_run_options, resumed_options
 
     options: dict = {}
     if args.config:
@@ -68,6 +69,13 @@ def _train(args: argparse.Namespace) -> int:
         "val_max_samples": args.val_max_samples, "backend": args.backend, "init": args.init,
     }
     options.update({key: value for key, value in overrides.items() if value is not None})
+    unknown = sorted(set(args.override or ()) - {field.name for field in fields(TrainConfig)})
+    if unknown:
+        raise SystemExit(f"geomvs train: --override: unknown options {unknown}")
+    saved = read_run_options(args.out) if args.resume and args.out else None
+    if saved is not None:  # the run's own options, and the given ones that may change
+        source = Path(args.out) / RUN_OPTIONS
+        options = resumed_options(saved, options, override=set(args.override or ()), source=str(source))
     for key in ("crop_size", "milestones", "milestone_steps", "stage_weights", "lights"):
         if key in options:
             options[key] = tuple(options[key])
@@ -119,7 +127,12 @@ def _add_train(commands) -> argparse.ArgumentParser:
     train.add_argument("--backend", help="torch.distributed backend under torchrun (default: nccl on GPU, gloo on CPU)")
     train.add_argument("--init", help="start from this checkpoint's weights, with a fresh optimiser and "
                        "schedule (fine-tuning; the official --loadckpt); a --resume run ignores it")
-    train.add_argument("--resume", action="store_true", help="continue from {out}/last.ckpt")
+    train.add_argument("--resume", action="store_true",
+                       help="continue from {out}/last.ckpt with the run's own options ({out}/run.json): "
+                       "'geomvs train --out DIR --resume' needs no more")
+    train.add_argument("--override", nargs="+", action="extend", metavar="KEY",
+                       help="with --resume: accept these options changed (e.g. lr); the epochs, steps, saving, "
+                       "workers and device may change without it")
     train.add_argument("--overwrite", action="store_true",
                        help="start afresh in an --out that holds a run, removing its logs and checkpoints (without "
                        "it, or --resume, such a folder is refused)")

@@ -48,6 +48,7 @@ from geomvs_models.training.distributed import (
     world_size,
 )
 from geomvs_models.training.log import append_log, read_log, truncate_log
+from geomvs_models.training.run_options import RUN_OPTIONS, write_run_options
 from geomvs_models.training.sampler import EpochSampler
 from geomvs_models.training.schedule import learning_rate, set_learning_rate
 from geomvs_models.training.validation import validate
@@ -93,7 +94,8 @@ def train(config: TrainConfig, *, resume: bool = False, overwrite: bool = False)
         raise ValueError("resume, overwrite: expected one of them (continue a run, or replace it), got both")
     lead = int(os.environ.get("RANK", "0")) == 0  # before the process group exists: torchrun's rank
     earlier = run_files(config.out)
-    if earlier and not resume:
+    # run.json alone is a run that stopped before its first step: nothing to lose, nothing to resume
+    if [path for path in earlier if path.name != RUN_OPTIONS] and not resume:
         if not overwrite:
             names = ", ".join(path.name for path in earlier[:4]) + (", ..." if len(earlier) > 4 else "")
             raise ValueError(f"{config.out}: holds a training run ({names}); pass --resume to continue it or "
@@ -118,7 +120,7 @@ def run_files(out: str | os.PathLike) -> list[Path]:
     folder = Path(out)
     if not folder.is_dir():
         return []
-    names = ("log.jsonl", "val.jsonl", "last.ckpt", "loss_curve.png")
+    names = ("log.jsonl", "val.jsonl", "last.ckpt", "loss_curve.png", RUN_OPTIONS)
     return sorted(path for path in folder.iterdir()
                   if path.is_file() and (path.name in names or re.fullmatch(r"checkpoint_\d+\.ckpt", path.name)))
 
@@ -206,6 +208,7 @@ class _Run:
         if self.lead:
             for path in (self.log_path, self.val_path):
                 path.unlink(missing_ok=True)  # a fresh run starts fresh logs
+            write_run_options(self.out, self.config)  # what `geomvs train --out DIR --resume` restores
 
     def _steps(self, network: torch.nn.Module) -> None:
         """Step 5: the remaining steps, epoch by epoch, with their logs, checkpoints and validations."""

@@ -137,3 +137,29 @@ def test_an_interrupted_save_leaves_nothing_behind_after_the_next_start(make_con
     kept.write_text("mine")
     train(make_config(tmp_path, max_steps=2), resume=True)
     assert not stale.exists() and kept.read_text() == "mine"
+
+
+def test_resume_restores_the_runs_options_and_refuses_a_changed_one(synthetic, tmp_path, capsys, caplog):
+    """The README's short form, ``geomvs train --out DIR --resume``, takes every option from the run."""
+    import logging
+
+    out = tmp_path / "run"
+    argv = ["train", "--data", str(synthetic.training_root), "--list", str(synthetic.train_list), "--out", str(out),
+            "--nviews", "3", "--crop", *map(str, CROP), "--max-steps", "1", "--lr", "5e-4", "--quiet"]
+    assert main(argv) == 0
+    saved = json.loads((out / "run.json").read_text())
+    assert saved["lr"] == 5e-4 and saved["nviews"] == 3 and saved["crop_size"] == list(CROP)
+    assert main(["train", "--out", str(out), "--resume", "--max-steps", "2", "--quiet"]) == 0
+    assert [entry["step"] for entry in read_log(out / "log.jsonl")] == [1, 2]
+    assert [entry["lr"] for entry in read_log(out / "log.jsonl")][-1] == 5e-4 * (1 / 3 + 2 / 3 / 500)
+    capsys.readouterr()
+    before = _files(out)
+    assert main(["train", "--out", str(out), "--resume", "--max-steps", "3", "--lr", "0.1", "--quiet"]) == 2
+    assert capsys.readouterr().err == (f"geomvs train: --resume: --lr 0.1 differs from the run's 0.0005 "
+                                       f"({out / 'run.json'}); pass --override lr to change it\n")
+    assert _files(out) == before
+    with caplog.at_level(logging.INFO):
+        assert main(["train", "--out", str(out), "--resume", "--max-steps", "3", "--lr", "1e-4",
+                     "--override", "lr", "--quiet"]) == 0
+    assert "resume: lr 0.0005 -> 0.0001 (--override)" in caplog.text
+    assert read_log(out / "log.jsonl")[-1]["lr"] < 1e-4
