@@ -10,7 +10,7 @@ from collections.abc import Mapping
 
 import torch
 
-__all__ = ["check_shapes", "check_finite", "check_depth_range"]
+__all__ = ["check_shapes", "check_finite", "check_num_depths", "check_depth_range"]
 
 
 def check_shapes(
@@ -72,6 +72,16 @@ def check_finite(name: str, tensor: torch.Tensor) -> None:
         raise ValueError(f"{name}: expected finite values, found {bad} non-finite entries")
 
 
+def check_num_depths(num_depths: int) -> None:
+    """Validate a hypothesis count.
+
+    Raises:
+        ValueError: if D < 2.
+    """
+    if int(num_depths) < 2:
+        raise ValueError(f"num_depths: expected at least 2 hypotheses, got {num_depths}")
+
+
 def check_depth_range(depth_min: torch.Tensor, depth_max: torch.Tensor, num_depths: int) -> None:
     """Validate a depth range and hypothesis count.
 
@@ -83,8 +93,7 @@ def check_depth_range(depth_min: torch.Tensor, depth_max: torch.Tensor, num_dept
     Raises:
         ValueError: if D < 2, a bound is not finite, or depth_min >= depth_max anywhere.
     """
-    if int(num_depths) < 2:
-        raise ValueError(f"num_depths: expected at least 2 hypotheses, got {num_depths}")
+    check_num_depths(num_depths)
     check_finite("depth_min", depth_min)
     check_finite("depth_max", depth_max)
     if bool((depth_min >= depth_max).any()):

@@ -16,7 +16,7 @@ from typing import Literal
 import torch
 import torch.nn.functional as F
 
-from geomvs.checks import check_depth_range, check_finite, check_shapes
+from geomvs.checks import check_depth_range, check_finite, check_num_depths, check_shapes
 from geomvs.precision import full_precision
 
 __all__ = [
@@ -207,8 +207,7 @@ def _window(
     The centre is the depth, or its inverse with ``inverse``.
     """
     check_shapes({"depth": (depth, "B H W")})
-    if int(num_depths) < 2:
-        raise ValueError(f"num_depths: expected at least 2 hypotheses, got {num_depths}")
+    check_num_depths(num_depths)
     check_finite("depth", depth)
     name = "inverse_interval" if inverse else "interval"
     if isinstance(interval, (int, float)):

@@ -167,7 +167,7 @@ class _SharedFlags:
 
     def __init__(self, group):
         self._group = group
-        self._seen = group._option_string_actions if hasattr(group, "_option_string_actions") else {}
+        self._seen = group._option_string_actions  # shared with the parser, so it holds the demo's own flags
 
     def add_argument(self, *flags, **options):
         if any(flag in self._seen for flag in flags):
@@ -230,7 +230,7 @@ def build_parser(registry: Registry, argv: list[str] | None = None) -> argparse.
     if command == "demo":
         shared = _SharedFlags(demo.add_argument_group("options of the methods"))
         for name in chosen:
-            _add_flags(registry.estimators[name], shared)
+            registry.estimators[name].add_flags(shared)
     demo.set_defaults(run=lambda args: _demo(args, registry))
 
     evaluate = commands.add_parser(
@@ -278,7 +278,7 @@ def build_parser(registry: Registry, argv: list[str] | None = None) -> argparse.
     predict.add_argument("--quiet", action="store_true", help="no progress bars")
     if command == "predict":
         for name in chosen:
-            _add_flags(registry.estimators[name], predict.add_argument_group(f"options of --estimator {name}"))
+            registry.estimators[name].add_flags(predict.add_argument_group(f"options of --estimator {name}"))
     predict.set_defaults(run=lambda args: _predict(args, registry))
 
     fuse = commands.add_parser("fuse", help="fuse the depth maps written by predict into one PLY per scan")
@@ -316,11 +316,6 @@ def build_parser(registry: Registry, argv: list[str] | None = None) -> argparse.
     for spec in registry.commands.values():
         spec.add_parser(commands)
     return parser
-
-
-def _add_flags(spec, parser) -> None:
-    if spec.add_arguments is not None:
-        spec.add_arguments(parser)
 
 
 def main(argv: list[str] | None = None, *, registry: Registry | None = None) -> int:

@@ -34,6 +34,7 @@ from typing import NamedTuple, Protocol
 import torch
 
 from geomvs.cameras import MultiViewCameras
+from geomvs.checks import check_num_depths
 from geomvs.plane_sweep import plane_sweep_depth
 
 __all__ = [
@@ -92,12 +93,15 @@ class EstimatorSpec:
     add_arguments: ArgumentAdder | None = None
     summary: str = ""
 
+    def add_flags(self, parser) -> None:
+        """Add its flags to ``parser`` (anything with ``add_argument``); none when it has no options."""
+        if self.add_arguments is not None:
+            self.add_arguments(parser)
+
     def options(self) -> tuple[str, ...]:
         """The option names its flags set, in the order they were added."""
-        if self.add_arguments is None:
-            return ()
         parser = argparse.ArgumentParser(add_help=False)
-        self.add_arguments(parser)
+        self.add_flags(parser)
         return tuple(action.dest for action in parser._actions)
 
     def from_args(self, args: argparse.Namespace, **fixed) -> Estimator:
@@ -201,8 +205,7 @@ def plane_sweep_estimator(
         window: ZNCC window side in pixels.
         device: where it runs (None: where the inputs are).
     """
-    if num_depths < 2:
-        raise ValueError(f"num_depths: expected at least 2 hypotheses, got {num_depths}")
+    check_num_depths(num_depths)  # at build time, before any data is read
 
     def estimate(images, cameras, depth_min, depth_max) -> DepthEstimate:
         result = plane_sweep_depth(

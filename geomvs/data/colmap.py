@@ -51,8 +51,8 @@ from geomvs.io import write_cam_txt, write_pair_txt
 from geomvs.io.atomic import atomic_write_bytes
 from geomvs.view_selection import select_views, view_selection_scores
 
-_pil = require("PIL.Image", extra="io", purpose="reading the image sizes of COLMAP models")
-Image, UnidentifiedImageError = _pil, _pil.UnidentifiedImageError
+Image = require("PIL.Image", extra="io", purpose="reading the image sizes of COLMAP models")
+UnidentifiedImageError = Image.UnidentifiedImageError
 
 __all__ = [
     "ColmapCamera",
