@@ -6,17 +6,28 @@ projected into the reference view at ``(x', y')`` with depth ``d'``. The source 
 reference when ``|(x', y') - (u, v)|`` and ``|d' - d| / d`` are small. Every function here is
 vectorised over the ``S`` source views of a reference view.
 
-Relation to the official numpy/OpenCV code: it samples the source depth with ``cv2.remap``, whose
-bilinear weights are quantised to 1/32 pixel and which blends the image border with zeros. Here
-sampling is exact bilinear and a source sample counts only where ``(x, y)`` lies inside the source
-image (``0 <= x <= W - 1``, ``0 <= y <= H - 1``), in front of both cameras, with positive depths, so
-results match it to interpolation precision rather than bit for bit.
+Two ways to sample the source depth at ``(x, y)`` (``sampling=``):
+
+- ``"bilinear"`` (default): exact bilinear, differentiable; a source sample counts only where ``(x, y)`` lies
+  inside the source image (``0 <= x <= W - 1``, ``0 <= y <= H - 1``).
+- ``"opencv"``: the official numpy/OpenCV code's ``cv2.remap(depth_src, x, y, cv2.INTER_LINEAR)`` rule by rule.
+  OpenCV turns each float coordinate into fixed point, ``X = round(32 x)`` (to nearest, ties to even), whose
+  integer part ``X >> 5`` picks the top-left pixel and whose fraction ``(X & 31) / 32`` sets the bilinear
+  weights (each weight a product of two multiples of 1/32, exact in float32); the four taps are summed in
+  float32 in the order top-left, top-right, bottom-left, bottom-right, and a tap outside the image reads 0
+  (``BORDER_CONSTANT``), so a sample straddling the border is blended with zeros, and one wholly outside is 0.
+  A sample counts where any tap is inside (the official check then rejects blended samples through the depth
+  test, as it does). Not differentiable in the sample position (the weights are piecewise constant).
+
+Either way a sample also needs the point in front of the source camera, positive depths, and a positive
+reprojected depth.
 """
 
 from __future__ import annotations
 
 from typing import NamedTuple
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -29,11 +40,18 @@ __all__ = [
     "GeometricConsistency",
     "FilteredDepth",
     "DYNAMIC_LEVELS",
+    "SAMPLINGS",
     "reproject_depth",
     "geometric_consistency",
     "filter_depth",
     "dynamic_consistency",
 ]
+
+SAMPLINGS: tuple[str, ...] = ("bilinear", "opencv")
+"""The ways to sample a source depth map (see the module docstring)."""
+
+# OpenCV's remap fixed point: INTER_BITS = 5, INTER_TAB_SIZE = 32 steps per pixel.
+_REMAP_STEPS = 32
 
 # TransMVSNet's dynamic levels: level i passes a view when dist < i / 4 px and rel < i / 1300.
 DYNAMIC_LEVELS: tuple[int, ...] = tuple(range(2, 11))
@@ -46,11 +64,12 @@ class Reprojection(NamedTuple):
 
     Attributes:
         src_xy: shape `(B, S, H, W, 2)`: the reference point projected into each source view, (x, y).
-        src_depth: shape `(B, S, H, W)`: the source depth sampled bilinearly there.
+        src_depth: shape `(B, S, H, W)`: the source depth sampled there (bilinear, or as ``cv2.remap`` does).
         reprojected_xy: shape `(B, S, H, W, 2)`: the lifted source sample projected back into the reference.
         reprojected_depth: shape `(B, S, H, W)`: its z-depth in the reference camera.
         valid: shape `(B, S, H, W)`: reference depth > 0, point in front of the source camera and inside
-            the source image, sampled source depth > 0 and reprojected depth > 0.
+            the source image (``"opencv"``: some tap inside), sampled source depth > 0 and reprojected
+            depth > 0.
     """
 
     src_xy: torch.Tensor
@@ -99,7 +118,7 @@ class _RoundTrip(NamedTuple):
     """Planar internals of the round trip, ``N = H * W``; entries where ``valid`` is False are finite garbage."""
 
     grid: torch.Tensor  # (B, S, 2, N): source (x, y) normalised to [-1, 1] (align_corners=True), clamped to [-2, 2]
-    src_depth: torch.Tensor  # (B, S, N): bilinear source depth
+    src_depth: torch.Tensor  # (B, S, N): the sampled source depth
     back: torch.Tensor  # (B, S, 3, N): reference homogeneous pixel (x' d', y' d', d')
     valid: torch.Tensor  # (B, S, N)
 
@@ -155,6 +174,70 @@ def _flat_pixels(height: int, width: int, like: torch.Tensor) -> torch.Tensor:
     return torch.stack((u.reshape(-1), v.reshape(-1)))
 
 
+def _check_sampling(sampling: str) -> None:
+    if sampling not in SAMPLINGS:
+        raise ValueError(f"sampling: expected one of {', '.join(SAMPLINGS)}, got {sampling!r}")
+
+
+def _remap_opencv(maps: torch.Tensor, xy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``cv2.remap(map, x, y, cv2.INTER_LINEAR)`` with a zero border, per map (module docstring).
+
+    Args:
+        maps: shape `(M, Hs, Ws)`.
+        xy: shape `(M, 2, N)`: pixel coordinates (x, y), pixel centres at integers; finite. OpenCV's maps
+            are float32: pass float32 coordinates for its rounding.
+
+    Returns:
+        The samples `(M, N)` in ``maps``' dtype, and `(M, N)` bool: some tap inside the map.
+    """
+    count, src_h, src_w = maps.shape
+    # Far outside is outside: the clamp keeps the fixed point in int32 and changes no sample.
+    fixed = torch.round(xy.clamp(-4.0 - max(src_h, src_w), 4.0 + max(src_h, src_w)) * _REMAP_STEPS).to(torch.int32)
+    corner = fixed >> 5  # floor(X / 32): the top-left tap
+    fraction = (fixed & (_REMAP_STEPS - 1)).to(maps.dtype) / _REMAP_STEPS
+    x0, y0 = corner[:, 0], corner[:, 1]
+    fx, fy = fraction[:, 0], fraction[:, 1]
+    # A zero frame round the map: every tap outside reads it.
+    padded = F.pad(maps, (1, 1, 1, 1)).reshape(count, -1)
+    row = src_w + 2
+
+    def tap(dy: int, dx: int) -> torch.Tensor:
+        x = (x0 + (dx + 1)).clamp(0, src_w + 1)
+        y = (y0 + (dy + 1)).clamp(0, src_h + 1)
+        return torch.gather(padded, 1, (y * row + x).long())
+
+    wx0, wy0 = 1 - fx, 1 - fy
+    sampled = tap(0, 0) * (wy0 * wx0) + tap(0, 1) * (wy0 * fx) + tap(1, 0) * (fy * wx0) + tap(1, 1) * (fy * fx)
+    inside = (x0 >= -1) & (x0 < src_w) & (y0 >= -1) & (y0 < src_h)
+    return sampled, inside
+
+
+def _official_pixel_map(
+    ref_intrinsics: torch.Tensor,
+    ref_extrinsics: torch.Tensor,
+    src_intrinsics: torch.Tensor,
+    src_extrinsics: torch.Tensor,
+) -> torch.Tensor:
+    """Reference ``(u d, v d, d, 1)`` -> source ``(x z, y z, z)``, `(B, S, 3, 4)` float64, as the official code has it.
+
+    The official numpy code inverts ``K_ref`` and ``E_ref`` and multiplies ``E_src @ inv(E_ref)`` in float32
+    (numpy keeps the cameras' dtype), then applies them to float64 pixels. Those float32 roundings move the
+    coordinates by up to ~3e-5 pixel, enough to tip a 1/32-pixel rounding now and then, so the same numpy
+    steps are taken here, one camera pair at a time as the official code does, and only their product is
+    formed in float64.
+    """
+    inv_k = [np.linalg.inv(k) for k in ref_intrinsics.detach().float().cpu().numpy()]
+    inv_e = [np.linalg.inv(e) for e in ref_extrinsics.detach().float().cpu().numpy()]
+    src_k, src_e = src_intrinsics.detach().float().cpu().numpy(), src_extrinsics.detach().float().cpu().numpy()
+    maps = np.zeros((*src_k.shape[:2], 3, 4))
+    for b, s in np.ndindex(*src_k.shape[:2]):
+        relative = np.matmul(src_e[b, s], inv_e[b]).astype(np.float64)
+        lift = np.eye(4)
+        lift[:3, :3] = inv_k[b]
+        maps[b, s] = src_k[b, s].astype(np.float64) @ (relative @ lift)[:3]
+    return torch.from_numpy(maps).to(ref_intrinsics.device)
+
+
 def _round_trip(
     ref_depth: torch.Tensor,
     src_depths: torch.Tensor,
@@ -162,6 +245,7 @@ def _round_trip(
     ref_extrinsics: torch.Tensor,
     src_intrinsics: torch.Tensor,
     src_extrinsics: torch.Tensor,
+    sampling: str = "bilinear",
 ) -> _RoundTrip:
     # Everything per pixel is planar (..., k, N) and out of place: on CPU, elementwise kernels over a
     # contiguous last dimension are several times faster than over small interleaved ones.
@@ -197,24 +281,41 @@ def _round_trip(
     ref_h = torch.cat(
         (_flat_pixels(height, width, ref_depth)[None] * depth, depth, torch.ones_like(depth)), dim=1
     )  # (B, 4, N): (u d, v d, d, 1)
-    fwd = torch.bmm(fwd_map, ref_h).reshape(batch, views, 3, -1)  # one GEMM for all source views
-    src_z = fwd[:, :, 2]
     tiny = torch.finfo(dtype).tiny
-    # Behind the camera the quotient is meaningless but must stay finite (CUDA reads a NaN grid as
-    # pixel 0): the clamps keep it finite and off the image, and `inside` drops it anyway.
-    grid = (fwd[:, :, :2] / src_z.clamp(min=tiny)[:, :, None]).clamp(-2.0, 2.0)
-    # A few ulps of slack keep pixel centres that land exactly on the border (a source camera equal to
-    # the reference, say) inside despite rounding; bilinear weights there are ~1e-6 off the border.
-    edge = 1 + 32 * torch.finfo(dtype).eps
-    inside = (torch.maximum(grid[:, :, 0].abs(), grid[:, :, 1].abs()) <= edge) & (src_z > 0) & (depth > 0)
-
-    sampled = F.grid_sample(
-        src_depths.reshape(batch * views, 1, src_h, src_w),
-        grid.reshape(batch * views, 2, 1, -1).permute(0, 2, 3, 1),
-        mode="bilinear",
-        padding_mode="zeros",
-        align_corners=True,
-    ).reshape(batch * views, 1, -1)
+    if sampling == "opencv":
+        # OpenCV rounds pixel coordinates, so they are computed as the official numpy code computes its
+        # cv2.remap maps: its float32 camera matrices applied in float64, handed over as float32 (float32
+        # arithmetic would tip a coordinate within ~1e-3 of a rounding tie once in a few hundred samples).
+        # Grid units for the way back, unrounded as the official code lifts them.
+        pixel_map = _official_pixel_map(ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics).to(work)
+        wide = depth.to(work)  # (u d, v d) exact, as numpy's int64 pixels times float32 depths are
+        wide_h = torch.cat((_flat_pixels(height, width, wide)[None] * wide, wide, torch.ones_like(wide)), dim=1)
+        fwd = torch.bmm(pixel_map.reshape(batch, 3 * views, 4), wide_h).reshape(batch, views, 3, -1)
+        src_z = fwd[:, :, 2]
+        pixels = (fwd[:, :, :2] / src_z.clamp(min=torch.finfo(work).tiny)[:, :, None]).clamp(-1e6, 1e6)
+        sampled, tapped = _remap_opencv(src_depths.reshape(batch * views, src_h, src_w),
+                                        pixels.reshape(batch * views, 2, -1).float())
+        sampled = sampled[:, None]
+        src_z = src_z.to(dtype)
+        inside = tapped.reshape(batch, views, -1) & (src_z > 0) & (depth > 0)
+        grid = (pixels * torch.tensor([scale_x, scale_y], dtype=work, device=device)[:, None] - 1).to(dtype)
+    else:
+        fwd = torch.bmm(fwd_map, ref_h).reshape(batch, views, 3, -1)  # one GEMM for all source views
+        src_z = fwd[:, :, 2]
+        # Behind the camera the quotient is meaningless but must stay finite (CUDA reads a NaN grid as
+        # pixel 0): the clamps keep it finite and off the image, and `inside` drops it anyway.
+        grid = (fwd[:, :, :2] / src_z.clamp(min=tiny)[:, :, None]).clamp(-2.0, 2.0)
+        # A few ulps of slack keep pixel centres that land exactly on the border (a source camera equal to
+        # the reference, say) inside despite rounding; bilinear weights there are ~1e-6 off the border.
+        edge = 1 + 32 * torch.finfo(dtype).eps
+        inside = (torch.maximum(grid[:, :, 0].abs(), grid[:, :, 1].abs()) <= edge) & (src_z > 0) & (depth > 0)
+        sampled = F.grid_sample(
+            src_depths.reshape(batch * views, 1, src_h, src_w),
+            grid.reshape(batch * views, 2, 1, -1).permute(0, 2, 3, 1),
+            mode="bilinear",
+            padding_mode="zeros",
+            align_corners=True,
+        ).reshape(batch * views, 1, -1)
 
     # (x' d', y' d', d') = R_back @ (t_x, t_y, 1) * d_src + shift.
     rotated = torch.bmm(back_rot, grid.reshape(batch * views, 2, -1)) + back_col
@@ -279,10 +380,13 @@ def reproject_depth(
     ref_extrinsics: torch.Tensor,
     src_intrinsics: torch.Tensor,
     src_extrinsics: torch.Tensor,
+    *,
+    sampling: str = "bilinear",
 ) -> Reprojection:
     """Project every reference pixel into each source view and back with the source depth found there.
 
-    Differentiable in both depth maps (bilinear sampling) and the cameras.
+    Differentiable in both depth maps and the cameras (``sampling="opencv"``: in the depth maps only, the
+    sample weights being piecewise constant in the position).
 
     Args:
         ref_depth: shape `(B, H, W)`: reference z-depth (<= 0 marks a missing depth).
@@ -291,6 +395,7 @@ def reproject_depth(
         ref_extrinsics: shape `(B, 4, 4)`: world-to-camera.
         src_intrinsics: shape `(B, S, 3, 3)`.
         src_extrinsics: shape `(B, S, 4, 4)`.
+        sampling: ``"bilinear"`` or ``"opencv"`` (the official ``cv2.remap``; see the module docstring).
 
     Returns:
         :class:`Reprojection` with `(B, S, H, W)` maps.
@@ -305,7 +410,8 @@ def reproject_depth(
     (torch.Size([1, 2, 4, 5, 2]), torch.Size([1, 2, 4, 5]))
     """
     dims = _check_inputs(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics)
-    trip = _round_trip(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics)
+    _check_sampling(sampling)
+    trip = _round_trip(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics, sampling)
     batch, views, height, width = dims["B"], dims["S"], dims["H"], dims["W"]
     valid = trip.valid[:, :, None]
     zero = torch.zeros((), dtype=ref_depth.dtype, device=ref_depth.device)
@@ -335,6 +441,7 @@ def geometric_consistency(
     *,
     pixel_threshold: float = 1.0,
     depth_threshold: float = 0.01,
+    sampling: str = "bilinear",
 ) -> GeometricConsistency:
     """Which source views agree with each reference pixel (MVSNet's ``check_geometric_consistency``).
 
@@ -350,12 +457,14 @@ def geometric_consistency(
         src_extrinsics: shape `(B, S, 4, 4)`.
         pixel_threshold: reprojection distance bound in reference pixels.
         depth_threshold: relative depth difference bound.
+        sampling: ``"bilinear"`` or ``"opencv"`` (the official ``cv2.remap``; see the module docstring).
 
     Returns:
         :class:`GeometricConsistency`.
     """
     dims = _check_inputs(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics)
-    trip = _round_trip(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics)
+    _check_sampling(sampling)
+    trip = _round_trip(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics, sampling)
     dist, rel = _errors(trip, ref_depth)
     agree = trip.valid & (dist < pixel_threshold) & (rel < depth_threshold)
     count = agree.sum(dim=1, dtype=_count_dtype(dims["S"]))
@@ -377,6 +486,7 @@ def filter_depth(
     min_views: int = 3,
     pixel_threshold: float = 1.0,
     depth_threshold: float = 0.01,
+    sampling: str = "bilinear",
 ) -> FilteredDepth:
     """Keep reference pixels that at least ``min_views`` source views agree with (MVSNet's rule).
 
@@ -390,6 +500,7 @@ def filter_depth(
         min_views: agreeing views needed (MVSNet and CasMVSNet use 3, TransMVSNet's DTU script 5).
         pixel_threshold: see :func:`geometric_consistency`.
         depth_threshold: see :func:`geometric_consistency`.
+        sampling: see :func:`geometric_consistency`.
 
     Returns:
         :class:`FilteredDepth`.
@@ -408,6 +519,7 @@ def filter_depth(
         src_extrinsics,
         pixel_threshold=pixel_threshold,
         depth_threshold=depth_threshold,
+        sampling=sampling,
     )
     mask = result.num_consistent >= int(min_views)
     return FilteredDepth(mask, result.depth, result.points, result.num_consistent)
@@ -423,6 +535,7 @@ def dynamic_consistency(
     src_extrinsics: torch.Tensor,
     *,
     min_views: int = 3,
+    sampling: str = "bilinear",
 ) -> FilteredDepth:
     """TransMVSNet's dynamic consistency check (from D2HC-RMVSNet / AA-RMVSNet).
 
@@ -443,6 +556,7 @@ def dynamic_consistency(
         src_intrinsics: shape `(B, S, 3, 3)`.
         src_extrinsics: shape `(B, S, 4, 4)`.
         min_views: views passing level 10 that suffice on their own (the official ``--thres_view``, default 3).
+        sampling: see :func:`geometric_consistency`.
 
     Returns:
         :class:`FilteredDepth`, ``num_consistent`` counting the views that pass level 10.
@@ -453,7 +567,8 @@ def dynamic_consistency(
     if int(min_views) < 1:
         raise ValueError(f"min_views: expected at least 1, got {min_views}")
     dims = _check_inputs(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics)
-    trip = _round_trip(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics)
+    _check_sampling(sampling)
+    trip = _round_trip(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics, sampling)
     batch, views, height, width = dims["B"], dims["S"], dims["H"], dims["W"]
     top = DYNAMIC_LEVELS[-1]
     # Level i passes iff 4 dist < i and 1300 rel < i, i.e. iff floor(max(4 dist, 1300 rel)) <= i - 1:

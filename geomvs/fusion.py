@@ -24,7 +24,7 @@ import torch
 from geomvs._optional import progress_bar
 from geomvs.cameras import unproject
 from geomvs.checks import check_shapes
-from geomvs.consistency import FilteredDepth, dynamic_consistency, filter_depth
+from geomvs.consistency import SAMPLINGS, FilteredDepth, dynamic_consistency, filter_depth
 from geomvs.io.ply import write_ply
 from geomvs.precision import at_least_float32
 
@@ -146,6 +146,7 @@ def _fuse_one(
     pixel_threshold: float,
     depth_threshold: float,
     average: Average,
+    sampling: str,
 ) -> FusedView:
     height, width = ref.depth.shape
     if not sources:
@@ -165,10 +166,11 @@ def _fuse_one(
     )
     if method == "geometric":
         result: FilteredDepth = filter_depth(
-            *args, min_views=min_views, pixel_threshold=pixel_threshold, depth_threshold=depth_threshold
+            *args, min_views=min_views, pixel_threshold=pixel_threshold, depth_threshold=depth_threshold,
+            sampling=sampling,
         )
     else:
-        result = dynamic_consistency(*args, min_views=min_views)
+        result = dynamic_consistency(*args, min_views=min_views, sampling=sampling)
     geo = result.mask[0]
     photo = torch.ones_like(geo)
     if ref.confidence is not None and conf_threshold is not None:
@@ -202,6 +204,7 @@ def iter_fused_views(
     pixel_threshold: float = 1.0,
     depth_threshold: float = 0.01,
     average: Average = "depth",
+    sampling: str = "bilinear",
     device: torch.device | str | None = None,
     progress: bool | str = True,
 ) -> Iterator[FusedView]:
@@ -221,6 +224,8 @@ def iter_fused_views(
         pixel_threshold: reprojection bound in pixels (geometric only).
         depth_threshold: relative depth bound (geometric only).
         average: ``"depth"`` (official) or ``"points"``; see the module docstring.
+        sampling: how a source depth map is sampled, ``"bilinear"`` or ``"opencv"`` (the official ``cv2.remap``,
+            :mod:`geomvs.consistency`).
         device: where to compute (default: where the loader puts the tensors).
         progress: show a tqdm progress bar; a string shows it with that label (e.g. ``"fuse scan1"``).
 
@@ -235,6 +240,8 @@ def iter_fused_views(
         raise ValueError(f"method: expected 'geometric' or 'dynamic', got {method!r}")
     if average not in ("depth", "points"):
         raise ValueError(f"average: expected 'depth' or 'points', got {average!r}")
+    if sampling not in SAMPLINGS:
+        raise ValueError(f"sampling: expected one of {', '.join(SAMPLINGS)}, got {sampling!r}")
     min_views = _DEFAULT_MIN_VIEWS[method] if min_views is None else int(min_views)
     if min_views < 1:
         raise ValueError(f"min_views: expected at least 1, got {min_views}")
@@ -268,6 +275,7 @@ def iter_fused_views(
             pixel_threshold=pixel_threshold,
             depth_threshold=depth_threshold,
             average=average,
+            sampling=sampling,
         )
 
 

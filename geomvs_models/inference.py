@@ -80,7 +80,8 @@ def transmvsnet_estimator(
     """TransMVSNet (:func:`load_transmvsnet`) as a :class:`geomvs.apps.estimators.Estimator`.
 
     The estimator maps ``(images (B, V, 3, H, W), cameras, depth_min (B,), depth_max (B,))`` to the finest
-    stage's depth and a confidence, ``DepthEstimate(depth, confidence)``, each `(B, H, W)` on ``device``, through
+    stage's depth and a confidence, ``DepthEstimate(depth, confidence, stage_confidences)``, each `(B, H, W)` on
+    ``device`` (the stages' own confidences at 1/4, 1/2 and full resolution), through
     :meth:`TransMVSNet.estimate`: stage cameras are the full-resolution ones scaled by 1/4, 1/2, 1, and the
     base interval is ``(depth_max - depth_min) / base_depths`` (192), which is exactly what the official call
     computes from a loader's 192 ``depth_values`` and its per-stage ``proj_matrices``.
@@ -109,7 +110,8 @@ def transmvsnet_estimator(
     def estimate(images: torch.Tensor, cameras: MultiViewCameras, depth_min: torch.Tensor,
                  depth_max: torch.Tensor) -> DepthEstimate:
         out = model.estimate(images.to(device), cameras.to(device), depth_min.to(device), depth_max.to(device))
-        return DepthEstimate(out.depth, out.official_confidence if confidence == "official" else out.confidence)
+        return DepthEstimate(out.depth, out.official_confidence if confidence == "official" else out.confidence,
+                             tuple(stage.confidence for stage in out.stages))
 
     return estimate
 

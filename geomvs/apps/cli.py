@@ -364,6 +364,8 @@ def _fuse(args: argparse.Namespace) -> int:
         filters = f"--prob-threshold {args.prob_threshold}, --num-consistent {args.num_consistent}"
     else:
         options = {"conf_threshold": args.conf_threshold, "min_views": args.min_views}
+        if args.sampling != "bilinear":  # the default is no option, so earlier records (and the demo's) still match
+            options["sampling"] = args.sampling
         filters = f"--conf-threshold {args.conf_threshold}, --min-views {args.min_views}"
     result = fuse_output(args.out, method=args.method, overwrite=args.overwrite, progress=not args.quiet, **options)
     for path in result.written:
@@ -566,6 +568,7 @@ def build_parser(registry: Registry, argv: list[str] | None = None) -> argparse.
             registry.estimators[name].add_flags(predict.add_argument_group(f"options of --estimator {name}"))
     predict.set_defaults(run=lambda args: _predict(args, registry))
 
+    from geomvs.consistency import SAMPLINGS
     from geomvs.fusibile import FUSIBILE_DEFAULTS
 
     fuse = commands.add_parser(
@@ -584,6 +587,10 @@ def build_parser(registry: Registry, argv: list[str] | None = None) -> argparse.
                       "from predict is the three stages' product unless --confidence finest (default: 0.3)")
     fuse.add_argument("--min-views", type=int, default=None,
                       help="geometric / dynamic: consistent source views needed (default: 5 geometric, 3 dynamic)")
+    fuse.add_argument("--sampling", choices=SAMPLINGS, default="bilinear",
+                      help="geometric / dynamic: how a source depth map is read at a reprojected point: exact "
+                      "bilinear, or opencv: the official scripts' cv2.remap with OpenCV 4 (the version they pin), "
+                      "coordinates rounded to 1/32 pixel and the border blended with zeros (default: bilinear)")
     fuse.add_argument("--prob-threshold", type=float, default=FUSIBILE_DEFAULTS["prob_threshold"],
                       help="gipuma: zero the depths of confidence below this first (default: 0.01, gipuma.py's)")
     fuse.add_argument("--disp-threshold", type=float, default=FUSIBILE_DEFAULTS["disp_threshold"],

@@ -3,7 +3,7 @@
 An estimator maps the views of one reference image to its depth::
 
     estimator(images (B, V, 3, H, W), cameras (MultiViewCameras, B x V, H x W), depth_min (B,), depth_max (B,))
-        -> DepthEstimate(depth (B, H, W), confidence (B, H, W))
+        -> DepthEstimate(depth (B, H, W), confidence (B, H, W)[, stage_confidences])
 
 with view 0 the reference, images RGB in [0, 1] and depths in the cameras' units. Inputs may come on any
 device; an estimator moves them where it runs and returns its maps there. The command line calls it under
@@ -29,7 +29,7 @@ import argparse
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from importlib.metadata import entry_points
-from typing import NamedTuple, Protocol
+from typing import Protocol
 
 import torch
 
@@ -53,16 +53,35 @@ PLUGIN_GROUP = "geomvs.plugins"
 """Entry-point group of packages that add estimators or commands: each entry is a ``register(registry)``."""
 
 
-class DepthEstimate(NamedTuple):
-    """What an estimator returns.
+@dataclass(frozen=True)
+class DepthEstimate:
+    """What an estimator returns; a sequence of its two maps, ``depth, confidence = estimate``, as before stages.
 
     Attributes:
         depth: shape `(B, H, W)`: depth of the reference view.
         confidence: shape `(B, H, W)`: in [0, 1], higher is surer.
+        stage_confidences: a coarse-to-fine estimator's confidence of each stage, coarsest first, each
+            `(B, h_s, w_s)` at that stage's resolution (TransMVSNet: 1/4, 1/2 and 1); ``predict`` shows them beside
+            ``confidence``. Empty (the default) for a single-stage estimator.
     """
 
     depth: torch.Tensor
     confidence: torch.Tensor
+    stage_confidences: tuple[torch.Tensor, ...] = ()
+
+    def _maps(self) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.depth, self.confidence
+
+    def __iter__(self):
+        """``depth``, then ``confidence`` (the stages only by name)."""
+        return iter(self._maps())
+
+    def __len__(self) -> int:
+        return 2
+
+    def __getitem__(self, index):
+        """``estimate[0]`` is the depth, ``estimate[1]`` the confidence."""
+        return self._maps()[index]
 
 
 class Estimator(Protocol):

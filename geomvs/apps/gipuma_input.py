@@ -56,7 +56,7 @@ def write_gipuma_input(
     for view in sorted(entry.ref_view for entry in read_pair_txt(scan / "pair.txt")):
         name = f"{view:08d}"
         atomic_write_bytes(out / "images" / f"{name}.jpg", (scan / "images" / f"{name}.jpg").read_bytes())
-        camera = read_cam_txt(scan / "cams" / f"{name}_cam.txt")
+        camera = read_cam_txt(scan / "cams" / f"{name}_cam.txt", depth_range=False)
         projection = camera.intrinsic @ camera.extrinsic[:3, :4]
         text = "".join(" ".join(str(value) for value in row) + " \n" for row in projection) + "\n"
         atomic_write_bytes(out / "cams" / f"{name}.jpg.P", text.encode())

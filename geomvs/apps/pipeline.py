@@ -7,6 +7,8 @@
     {out}/{scan}/cams/{ref:08d}_cam.txt       the camera of that depth map (K at its resolution)
     {out}/{scan}/images/{ref:08d}.jpg         the reference image at that resolution
     {out}/{scan}/preview/{ref:08d}.png        image | depth | confidence, colour-mapped
+    {out}/{scan}/preview/{ref:08d}_stages.png each stage's confidence beside the one written (estimators with
+                                              stages: TransMVSNet; the official test.py's confidence/*_1|2|3.png)
     {out}/{scan}/pair.txt                     the data set's view selection (see predict_dataset)
     {out}/{scan}/manifest.json                the settings, the views expected and those done, and each view's
                                               stored image size and depth map size (``sizes``: view ->
@@ -34,7 +36,14 @@ import torch
 from geomvs._optional import progress_bar, require
 from geomvs.apps.estimators import Estimator
 from geomvs.apps.records import as_json, differences, output_lock, read_record, write_record
-from geomvs.apps.visualize import cloud_panels, depth_panels, error_panels, save_panels, save_png
+from geomvs.apps.visualize import (
+    cloud_panels,
+    depth_panels,
+    error_panels,
+    save_panels,
+    save_png,
+    stage_confidence_panels,
+)
 from geomvs.cameras import MultiViewCameras
 from geomvs.fusibile import fusibile_fusion
 from geomvs.fusion import FusedCloud, FusionView, iter_fused_views
@@ -141,8 +150,11 @@ def predict_dataset(
             scan, ref = filename.split("/")[0], int(batch["view_ids"][0, 0])
             bar.set_description(f"{label} {scan}")
             with torch.inference_mode():
-                depth, confidence = estimator(*estimator_inputs(batch))
-            _write_view(out, scan, ref, batch, depth[0].float().cpu(), confidence[0].float().cpu(), depth_units)
+                estimate = estimator(*estimator_inputs(batch))
+            depth, confidence = estimate  # a DepthEstimate, or any pair of maps
+            stages = getattr(estimate, "stage_confidences", ())
+            _write_view(out, scan, ref, batch, depth[0].float().cpu(), confidence[0].float().cpu(),
+                        [stage[0].float().cpu() for stage in stages], depth_units)
             done[scan].append(ref)
             if hasattr(dataset, "image_size"):
                 sizes[scan][str(ref)] = [*dataset.image_size(scan, ref), *depth.shape[-2:]]
@@ -155,6 +167,9 @@ MANIFEST = "manifest.json"
 
 FUSION_RECORD = "fusion.json"
 """Each fused scan's record, in its scan folder (see :func:`fuse_output`)."""
+
+_STAGES_PREVIEW = "_stages.png"
+"""Suffix of a view's stage-confidence preview in ``preview/`` (optional: only estimators with stages write it)."""
 
 _VIEW_FILES = {"depth_est": ".pfm", "confidence": ".pfm", "cams": "_cam.txt", "images": ".jpg", "preview": ".png"}
 
@@ -240,11 +255,12 @@ def _remove_outputs(out: Path, scan: str) -> None:
 
 
 def _write_view(out: Path, scan: str, ref: int, batch: dict, depth_map: torch.Tensor, conf_map: torch.Tensor,
-                depth_units: str) -> None:
+                stage_maps: list[torch.Tensor], depth_units: str) -> None:
     """One reference view's files of the output layout (see the module docstring).
 
     The preview is image | depth | confidence; a sample with ground truth (``depth`` and ``mask`` of the reference
     view at the maps' size, as the demo's) adds the ground truth, the error and the within-2-intervals mask.
+    ``stage_maps`` (the estimator's stage confidences, coarsest first; may be empty) get a preview of their own.
     """
     folder = out / scan
     for sub in _VIEW_FILES:
@@ -265,6 +281,8 @@ def _write_view(out: Path, scan: str, ref: int, batch: dict, depth_map: torch.Te
     else:
         panels = depth_panels(image, depth_map, conf_map, units=depth_units)
     save_panels(_view_path(folder, "preview", ref), panels)
+    if stage_maps:
+        save_panels(folder / "preview" / f"{ref:08d}{_STAGES_PREVIEW}", stage_confidence_panels(stage_maps, conf_map))
 
 
 def _scan_folder(out: Path, scan: str) -> Path:
@@ -304,7 +322,7 @@ def fuse_scan(
     usable = [(e.ref_view, [s for s in e.src_views if s in predicted]) for e in pairs]
 
     def load(view: int) -> FusionView:
-        camera = read_cam_txt(folder / "cams" / f"{view:08d}_cam.txt")
+        camera = read_cam_txt(folder / "cams" / f"{view:08d}_cam.txt", depth_range=False)
         image = iio.imread(folder / "images" / f"{view:08d}.jpg")
         return FusionView(
             torch.from_numpy(np.ascontiguousarray(read_pfm(folder / "depth_est" / f"{view:08d}.pfm"))),
@@ -446,7 +464,7 @@ _PICTURE_POINTS = 500_000
 def _save_cloud_picture(path: Path, folder: Path, cloud: FusedCloud) -> None:
     """The fused cloud seen by the scan's first reference camera, and shaded from an oblique one (PNG)."""
     first = read_pair_txt(folder / "pair.txt")[0].ref_view
-    camera = read_cam_txt(_view_path(folder, "cams", first))
+    camera = read_cam_txt(_view_path(folder, "cams", first), depth_range=False)
     height, width = read_pfm(_view_path(folder, "depth_est", first)).shape[:2]
     step = max(1, -(-len(cloud.points) // _PICTURE_POINTS))
     scale = max(1.0, 320 / width)  # small synthetic views drawn large enough to read

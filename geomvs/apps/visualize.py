@@ -39,6 +39,7 @@ __all__ = [
     "robust_range",
     "colorize",
     "depth_panels",
+    "stage_confidence_panels",
     "depth_errors",
     "error_panels",
     "render_panels",
@@ -219,6 +220,41 @@ def depth_panels(
         _map_panel("depth", depth, keep, DEPTH_CMAP, f"depth ({units})", vmin, vmax),
         _confidence_panel(confidence),
     ]
+
+
+def stage_confidence_panels(
+    stage_confidences: Sequence[np.ndarray | torch.Tensor],
+    confidence: np.ndarray | torch.Tensor,
+) -> list[Panel]:
+    """A coarse-to-fine estimate's confidences: each stage's | the one written (0..1 each).
+
+    A stage's map is shown at the written map's size by repeating its pixels (nearest neighbour: its own
+    pixels, not an interpolation); its title gives its resolution.
+
+    Args:
+        stage_confidences: coarsest first, each `(h_s, w_s)` with ``H / h_s`` and ``W / w_s`` whole numbers.
+        confidence: shape `(H, W)`: the confidence written (e.g. the stages' product).
+
+    Returns:
+        ``len(stage_confidences) + 1`` :class:`Panel` s.
+    """
+    confidence = _array(confidence, np.float64)
+    _check_maps(confidence=confidence)
+    height, width = confidence.shape
+    panels = []
+    for index, stage in enumerate(stage_confidences):
+        stage = _array(stage, np.float64)
+        _check_maps(**{f"stage_confidences[{index}]": stage})
+        h, w = stage.shape
+        if height % h or width % w:
+            raise ValueError(f"stage_confidences[{index}]: shape {(h, w)} does not divide the written confidence's "
+                             f"{(height, width)}")
+        shown = np.repeat(np.repeat(stage, height // h, axis=0), width // w, axis=1)
+        panels.append(_map_panel(f"stage {index + 1} confidence ({h}x{w})", shown, np.isfinite(shown),
+                                 CONFIDENCE_CMAP, "confidence", 0.0, 1.0))
+    panels.append(_map_panel(f"confidence written ({height}x{width})", confidence, np.isfinite(confidence),
+                             CONFIDENCE_CMAP, "confidence", 0.0, 1.0))
+    return panels
 
 
 def depth_errors(

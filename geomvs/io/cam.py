@@ -80,11 +80,13 @@ class MVSCamera(NamedTuple):
         return self.depth[3] if len(self.depth) >= 4 else None
 
 
-def read_cam_txt(path: str | os.PathLike) -> MVSCamera:
+def read_cam_txt(path: str | os.PathLike, *, depth_range: bool = True) -> MVSCamera:
     """Read an MVSNet ``cam.txt`` file.
 
     Args:
         path: the file to read.
+        depth_range: check the depth line (module docstring). False for readers that never use it, such as
+            fusion: the official ``test.py`` writes its output cameras with the depth line ``0.0 0.0 0.0 0.0``.
 
     Returns:
         MVSCamera with ``extrinsic`` `(4, 4)` and ``intrinsic`` `(3, 3)` float64 and the raw
@@ -136,7 +138,7 @@ def read_cam_txt(path: str | os.PathLike) -> MVSCamera:
     depth = _numbers(name, no, line, what)
     if not 2 <= len(depth) <= 4:
         raise ValueError(f"{name}: line {no}: expected 2 to 4 numbers ({what}), got {len(depth)}: {line!r}")
-    problem = _camera_problem(extrinsic, intrinsic, depth)
+    problem = _camera_problem(extrinsic, intrinsic, depth if depth_range else None)
     if problem is not None:
         part, expected = problem
         where = {
@@ -210,8 +212,9 @@ def write_cam_txt(
 _SINGULAR = 1e-9
 
 
-def _camera_problem(extrinsic: np.ndarray, intrinsic: np.ndarray, depth: Sequence[float]) -> tuple[str, str] | None:
-    """What makes a finite camera unusable, as ``(part, "expected ..., got ...")``, or None.
+def _camera_problem(extrinsic: np.ndarray, intrinsic: np.ndarray,
+                    depth: Sequence[float] | None) -> tuple[str, str] | None:
+    """What makes a finite camera unusable, as ``(part, "expected ..., got ...")``, or None (``depth`` None: unchecked).
 
     ``part`` is ``"rotation"``, ``"last row"`` (of the extrinsic), ``"intrinsic"`` or ``"depth"``, in file
     order, so that the reader names the lines and the writer the argument. The rules are the module docstring's.
@@ -222,6 +225,8 @@ def _camera_problem(extrinsic: np.ndarray, intrinsic: np.ndarray, depth: Sequenc
         return "last row", f"expected the last row of the extrinsic to be 0 0 0 1, got {extrinsic[3].tolist()}"
     if _is_singular(intrinsic):
         return "intrinsic", f"expected an invertible intrinsic K (non-zero focal lengths), got {intrinsic.tolist()}"
+    if depth is None:
+        return None
     numbers = " ".join(repr(float(v)) for v in depth)
     if not depth[0] > 0:
         return "depth", f"expected a positive depth_min (1st number), got '{numbers}'"

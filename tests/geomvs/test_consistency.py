@@ -1,6 +1,7 @@
 import functools
 import itertools
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -463,3 +464,114 @@ def test_reduced_precision_depth_maps_are_upcast():
     assert got.depth.dtype == torch.float32
     upcast = [a.float() for a in args]
     assert torch.equal(got.mask, filter_depth(*upcast, min_views=1).mask)
+
+
+# --- sampling="opencv": the official cv2.remap ------------------------------------------------------
+
+_OPENCV_REMAP = Path(__file__).resolve().parents[1] / "data" / "opencv_remap.npz"
+
+
+def _naive_cv2_remap(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """OpenCV 4's ``remap(image, x, y, INTER_LINEAR)`` (zero border), one sample at a time, as its C++ reads."""
+    h, w = image.shape
+    out = np.zeros(len(x), dtype=np.float32)
+    for i, (xi, yi) in enumerate(zip(x, y)):
+        # cvRound (to nearest, ties to even) of the coordinate times INTER_TAB_SIZE = 32.
+        fixed_x, fixed_y = int(np.rint(np.float32(xi) * np.float32(32))), int(np.rint(np.float32(yi) * np.float32(32)))
+        x0, y0 = fixed_x >> 5, fixed_y >> 5
+        ax, ay = np.float32((fixed_x & 31) / 32), np.float32((fixed_y & 31) / 32)
+        weights = [(1 - ay) * (1 - ax), (1 - ay) * ax, ay * (1 - ax), ay * ax]
+        total = np.float32(0)
+        for (dy, dx), weight in zip(((0, 0), (0, 1), (1, 0), (1, 1)), weights):
+            xx, yy = x0 + dx, y0 + dy
+            value = image[yy, xx] if 0 <= xx < w and 0 <= yy < h else np.float32(0)  # BORDER_CONSTANT 0
+            total = np.float32(total + np.float32(value * np.float32(weight)))
+        out[i] = total
+    return out
+
+
+def test_opencv_sampling_is_cv2_remap():
+    """Against OpenCV 4's own outputs (tests/data/make_opencv_remap.py): ties, borders, far outside."""
+    from geomvs.consistency import _remap_opencv
+
+    data = np.load(_OPENCV_REMAP)
+    depth, x, y, expected = data["depth"], data["x"], data["y"], data["sampled"]
+    sampled, inside = _remap_opencv(torch.from_numpy(depth)[None], torch.from_numpy(np.stack([x, y]))[None])
+    sampled, inside = sampled[0].numpy(), inside[0].numpy()
+    # OpenCV's float sums may round the last bit otherwise: a few ulps, against ~1 for exact bilinear.
+    np.testing.assert_allclose(sampled, expected, rtol=3e-7, atol=0)
+    assert np.array_equal(sampled == 0, expected == 0)
+    h, w = depth.shape
+    assert (expected[~inside] == 0).all() and inside[expected != 0].all()
+    assert not inside[(np.abs(x) > 2 * w) | (np.abs(y) > 2 * h)].any()
+    np.testing.assert_allclose(_naive_cv2_remap(depth, x, y), expected, rtol=3e-7, atol=0)
+    # Discriminating: exact bilinear differs from cv2 by up to a 1/64-pixel step of the depth's slope.
+    inner = (x > 0) & (x < w - 1) & (y > 0) & (y < h - 1)
+    assert np.abs(_bilinear(depth.astype(np.float64), x[inner], y[inner]) - expected[inner]).max() > 1.0
+
+
+def _official_geometric(ref_depth, k_ref, e_ref, src_depths, k_srcs, e_srcs, thres_view):
+    """The official test.py's reproject_with_depth / check_geometric_consistency / filter_depth averaging, in numpy.
+
+    float64 geometry as numpy computes it there, float32 remap coordinates, OpenCV 4's remap (naive loop).
+    """
+    h, w = ref_depth.shape
+    x_ref, y_ref = np.meshgrid(np.arange(w), np.arange(h))
+    x_ref, y_ref = x_ref.reshape(-1), y_ref.reshape(-1)
+    count, reprojected_sum = np.zeros((h, w), np.int32), np.zeros((h, w))
+    for depth_src, k_src, e_src in zip(src_depths, k_srcs, e_srcs):
+        xyz_ref = np.linalg.inv(k_ref) @ (np.vstack((x_ref, y_ref, np.ones_like(x_ref))) * ref_depth.reshape(-1))
+        xyz_src = (e_src @ np.linalg.inv(e_ref) @ np.vstack((xyz_ref, np.ones_like(x_ref))))[:3]
+        k_xyz_src = k_src @ xyz_src
+        xy_src = k_xyz_src[:2] / k_xyz_src[2:3]
+        x_src, y_src = xy_src[0].astype(np.float32), xy_src[1].astype(np.float32)
+        sampled = _naive_cv2_remap(depth_src, x_src, y_src)
+        xyz_src = np.linalg.inv(k_src) @ (np.vstack((xy_src, np.ones_like(x_ref))) * sampled)
+        xyz_back = (e_ref @ np.linalg.inv(e_src) @ np.vstack((xyz_src, np.ones_like(x_ref))))[:3]
+        depth_back = xyz_back[2].reshape(h, w).astype(np.float32)
+        k_xyz_back = k_ref @ xyz_back
+        xy_back = (k_xyz_back[:2] / k_xyz_back[2:3]).astype(np.float32)
+        dist = np.sqrt((xy_back[0].reshape(h, w) - x_ref.reshape(h, w)) ** 2
+                       + (xy_back[1].reshape(h, w) - y_ref.reshape(h, w)) ** 2)
+        relative = np.abs(depth_back - ref_depth) / ref_depth
+        mask = (dist < 1) & (relative < 0.01)
+        count += mask
+        reprojected_sum += np.where(mask, depth_back, 0)
+    return count >= thres_view, count, (reprojected_sum + ref_depth) / (count + 1)
+
+
+def test_opencv_consistency_is_the_official_rule_borders_included():
+    """filter_depth(sampling="opencv") against the official numpy/cv2 check, on views that leave the frame."""
+    _, depths, k, e = _scene(5, 24, 32, seed=4)
+    noisy = _noisy(depths, 0.002, seed=5).float()
+    ref, srcs = 2, [0, 1, 3, 4]
+    args = _split(noisy, k, e, ref, srcs, dtype=torch.float32)
+    result = filter_depth(*args, min_views=2, sampling="opencv")
+    as_np = [a[0].double().numpy() for a in args]
+    mask, count, depth = _official_geometric(as_np[0].astype(np.float32), as_np[2], as_np[3],
+                                             as_np[1].astype(np.float32), as_np[4], as_np[5], thres_view=2)
+    # The same rule, pixel for pixel (a sum within float rounding of a threshold could differ; none does here).
+    assert np.array_equal(result.num_consistent[0].numpy(), count) and np.array_equal(result.mask[0].numpy(), mask)
+    np.testing.assert_allclose(result.depth[0].numpy(), depth, rtol=1e-5)
+    # Exact bilinear sampling is not that rule: it counts other views at some pixels of this scene.
+    assert not np.array_equal(filter_depth(*args, min_views=2).num_consistent[0].numpy(), count)
+    # The scene exercises the border rule: some source samples straddle a source image's edge.
+    rep = reproject_depth(*args, sampling="opencv")
+    xy = rep.src_xy[0].numpy()
+    straddling = rep.valid[0].numpy() & (((xy[..., 0] > -1) & (xy[..., 0] < 0)) | (xy[..., 0] > 31))
+    assert straddling.any()
+    # There the zero border blends the depth down, and the official depth test rejects the sample.
+    blended = rep.src_depth[0].numpy()[straddling] < 0.99 * noisy[srcs].numpy().max()
+    assert blended.any()
+
+
+def test_opencv_sampling_differs_from_bilinear_only_by_the_rounding():
+    _, depths, k, e = _scene(4, 16, 20)
+    args = _split(depths, k, e, 1, [0, 2, 3], dtype=torch.float32)
+    exact, rounded = reproject_depth(*args), reproject_depth(*args, sampling="opencv")
+    both = exact.valid & rounded.valid
+    torch.testing.assert_close(exact.src_xy[both], rounded.src_xy[both], rtol=0, atol=1e-3)
+    gap = (exact.src_depth - rounded.src_depth)[both].abs()
+    assert 0 < gap.max() < 0.05 * depths.max()
+    with pytest.raises(ValueError, match="sampling: expected one of bilinear, opencv, got 'nearest'"):
+        reproject_depth(*args, sampling="nearest")

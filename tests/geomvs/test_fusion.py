@@ -108,7 +108,7 @@ def test_masks_follow_the_consistency_functions():
     confidence = torch.rand(depths.shape, generator=gen, dtype=torch.float64)
     pairs = [(2, [1, 3, 0]), (0, [1, 2, 3, 4])]
     for method, check in (("geometric", filter_depth), ("dynamic", dynamic_consistency)):
-        for conf_threshold in (None, 0.4):
+        for conf_threshold, sampling in ((None, "bilinear"), (0.4, "bilinear"), (0.4, "opencv")):
             fused = list(
                 iter_fused_views(
                     lambda i: FusionView(noisy[i], k[i], e[i], images[i], confidence[i]),
@@ -116,6 +116,7 @@ def test_masks_follow_the_consistency_functions():
                     method=method,
                     conf_threshold=conf_threshold,
                     min_views=2,
+                    sampling=sampling,
                     progress=False,
                 )
             )
@@ -128,6 +129,7 @@ def test_masks_follow_the_consistency_functions():
                     k[srcs][None],
                     e[srcs][None],
                     min_views=2,
+                    sampling=sampling,
                 ).mask[0]
                 photo = confidence[ref] > conf_threshold if conf_threshold is not None else torch.ones_like(expected)
                 np.testing.assert_array_equal(f.geo_mask, expected.numpy())
@@ -208,6 +210,8 @@ def test_bad_inputs_raise():
         fuse_depth_maps(depths, None, images, k, e, pairs, method="gipuma", progress=False)
     with pytest.raises(ValueError, match="average"):
         fuse_depth_maps(depths, None, images, k, e, pairs, average="median", progress=False)
+    with pytest.raises(ValueError, match="sampling: expected one of bilinear, opencv"):
+        fuse_depth_maps(depths, None, images, k, e, pairs, sampling="cubic", progress=False)
     with pytest.raises(ValueError, match="min_views"):
         fuse_depth_maps(depths, None, images, k, e, pairs, min_views=0, progress=False)
 

@@ -42,8 +42,13 @@ def test_an_estimator_is_built_from_its_own_flags_only():
     spec = Registry().add_estimator("constant", _constant, add_arguments=_constant_flags)
     images = torch.rand(2, 3, 3, 4, 5)
     built = spec.from_args(argparse.Namespace(value=2.5, num_depths=7, device="cpu"), device="cpu")
-    depth, confidence = built(images, None, torch.ones(2), torch.ones(2))
+    estimate = built(images, None, torch.ones(2), torch.ones(2))
+    depth = estimate.depth
     assert depth.shape == (2, 4, 5) and bool((depth == 2.5).all())
+    assert estimate.stage_confidences == ()  # a single-stage estimator has none
+    depth, confidence = estimate  # unpacks as the two maps
+    assert depth is estimate.depth and confidence is estimate.confidence
+    assert len(estimate) == 2 and estimate[0] is depth and estimate[-1] is confidence
     # A flag left at None keeps the factory's default.
     assert bool((spec.from_args(argparse.Namespace(value=None))(images, None, None, None).depth == 1.0).all())
 

@@ -6,6 +6,7 @@ import json
 import imageio.v3 as iio
 import numpy as np
 import pytest
+import torch
 import trimesh
 
 from geomvs.apps import pipeline
@@ -291,3 +292,58 @@ def test_gipuma_fusion_end_to_end(synthetic_dtu, tmp_path, caplog):
     np.testing.assert_allclose(normals[depth * (confidence >= 0.3) > 0], 1 / 1.732050808, rtol=1e-6)
     assert "--disp_thresh=0.25 --num_consistent=2" in (given / "fusibile.sh").read_text()
     assert sorted(p.name for p in (given / "images").iterdir()) == [f"{v:08d}.jpg" for v in range(5)]
+
+
+def test_stage_confidences_get_a_preview_of_their_own(small_dtu, tmp_path):
+    """An estimator with stages (coarsest first) adds preview/{ref}_stages.png; overwriting removes it."""
+    import torch.nn.functional as F
+
+    from geomvs.apps.estimators import DepthEstimate
+    from geomvs.apps.visualize import render_panels, stage_confidence_panels
+
+    def stages_of(confidence):
+        return tuple(F.avg_pool2d(confidence[:, None], factor)[:, 0] for factor in (4, 2)) + (confidence,)
+
+    registry = load_registry(plugins=False)
+    spec = registry.estimators["plane-sweep"]
+
+    def staged(**options):
+        estimate = spec.build(**options)
+
+        def run(*inputs):
+            result = estimate(*inputs)
+            return DepthEstimate(result.depth, result.confidence, stages_of(result.confidence))
+
+        return run
+
+    registry.estimators["plane-sweep"] = dataclasses.replace(spec, build=staged)
+    out = tmp_path / "out"
+    assert main(_predict(small_dtu, out, "--scans", "scan1"), registry=registry) == 0
+    for ref in range(4):
+        confidence = torch.from_numpy(read_pfm(out / "scan1" / "confidence" / f"{ref:08d}.pfm").copy())
+        picture = iio.imread(out / "scan1" / "preview" / f"{ref:08d}_stages.png")
+        stages = [stage[0] for stage in stages_of(confidence[None])]
+        expected = render_panels(stage_confidence_panels(stages, confidence))
+        assert np.array_equal(picture[..., :3], expected)
+    assert main(_predict(small_dtu, out, "--scans", "scan1", "--num-depths", "16", "--overwrite")) == 0
+    assert not list((out / "scan1" / "preview").glob("*_stages.png"))
+    assert len(list((out / "scan1" / "preview").glob("*.png"))) == 4
+
+
+def test_fuse_reads_the_official_test_py_output_folder(small_dtu, tmp_path):
+    """test.py's folder: no manifest, cameras with the depth line 0 0 0 0; fused as geomvs's own output is."""
+    import shutil
+
+    ours = tmp_path / "ours"
+    assert main(_predict(small_dtu, ours, "--scans", "scan1")) == 0
+    official = tmp_path / "official"
+    for sub in ("depth_est", "confidence", "cams", "images"):
+        shutil.copytree(ours / "scan1" / sub, official / "scan1" / sub)
+    shutil.copy(ours / "scan1" / "pair.txt", official / "scan1" / "pair.txt")
+    for cam in (official / "scan1" / "cams").iterdir():
+        lines = cam.read_text().splitlines()
+        cam.write_text("\n".join(lines[:-1] + ["0.0 0.0 0.0 0.0"]) + "\n")
+    fuse = ["fuse", "--method", "geometric", "--min-views", "1", "--sampling", "opencv", "--quiet"]
+    assert main([*fuse, "--out", str(ours)]) == 0 and main([*fuse, "--out", str(official)]) == 0
+    assert (official / "scan1.ply").read_bytes() == (ours / "scan1.ply").read_bytes()
+    assert len(trimesh.load(ours / "scan1.ply").vertices) > 0

@@ -24,6 +24,7 @@ from geomvs.apps.visualize import (
     render_panels,
     robust_range,
     save_panels,
+    stage_confidence_panels,
 )
 from geomvs.cameras import scale_intrinsics
 from geomvs.metrics import depth_metrics
@@ -81,6 +82,24 @@ def test_depth_panels_robust_range_units_and_a_confidence_colormap_of_its_own():
     assert masked.vmin == pytest.approx(np.percentile(depth[depth > 600], 2))
     with pytest.raises(ValueError, match="confidence"):
         depth_panels(image, depth, confidence[:, :5], units="mm")
+
+
+def test_stage_confidence_panels_show_each_stage_at_its_own_pixels():
+    rng = np.random.default_rng(3)
+    stages = [rng.uniform(0, 1, (3, 4)), torch.from_numpy(rng.uniform(0, 1, (6, 8))), rng.uniform(0, 1, (12, 16))]
+    written = rng.uniform(0, 1, (12, 16))
+    panels = stage_confidence_panels(stages, written)
+    assert [p.title for p in panels] == ["stage 1 confidence (3x4)", "stage 2 confidence (6x8)",
+                                         "stage 3 confidence (12x16)", "confidence written (12x16)"]
+    for panel, stage, factor in zip(panels, stages, (4, 2, 1)):
+        naive = np.array([[np.asarray(stage)[y // factor, x // factor] for x in range(16)] for y in range(12)])
+        assert np.array_equal(panel.values, naive)
+        assert (panel.cmap, panel.vmin, panel.vmax, panel.label) == (CONFIDENCE_CMAP, 0.0, 1.0, "confidence")
+    assert np.array_equal(panels[-1].values, written)
+    with pytest.raises(ValueError, match=r"stage_confidences\[0\].*\(5, 4\)"):
+        stage_confidence_panels([rng.uniform(0, 1, (5, 4))], written)
+    with pytest.raises(ValueError, match="confidence"):
+        stage_confidence_panels(stages, written[None])
 
 
 def test_depth_errors_against_a_naive_loop_and_depth_metrics():

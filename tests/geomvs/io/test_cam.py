@@ -198,6 +198,24 @@ def test_cameras_that_cannot_project_are_refused(tmp_path, mutate, message):
     assert str(error.value) == f"{path}: {message}"
 
 
+def test_a_reader_that_needs_no_depth_range_accepts_the_official_outputs_zero_line(tmp_path):
+    """The official test.py writes its output cameras with the depth line '0.0 0.0 0.0 0.0' (cam[1][3] is 0)."""
+    path = tmp_path / "00000000_cam.txt"
+    path.write_text("\n".join(_lines(DTU_TRAIN)[:11] + ["0.0 0.0 0.0 0.0"]) + "\n")
+    with pytest.raises(ValueError, match="line 12: expected a positive depth_min"):
+        read_cam_txt(path)
+    camera = read_cam_txt(path, depth_range=False)
+    assert camera.depth == (0.0, 0.0, 0.0, 0.0)
+    original = tmp_path / "original_cam.txt"
+    original.write_text(DTU_TRAIN)
+    np.testing.assert_array_equal(camera.intrinsic, read_cam_txt(original).intrinsic)
+    np.testing.assert_array_equal(camera.extrinsic, read_cam_txt(original).extrinsic)
+    # The camera itself is still checked.
+    path.write_text("\n".join(_lines(DTU_TRAIN)[:4] + ["0 0 0 2"] + _lines(DTU_TRAIN)[5:11] + ["0 0 0 0"]))
+    with pytest.raises(ValueError, match="last row"):
+        read_cam_txt(path, depth_range=False)
+
+
 @pytest.mark.parametrize(
     "extrinsic_rows,intrinsic_rows,depth_line",
     [
