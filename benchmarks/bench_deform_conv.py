@@ -14,13 +14,15 @@ per view, the last of each stage with 32 / 16 / 8 output channels), to compare w
 torchvision CPU kernel, which takes about 33 s for them on the 2-core development machine (quoted, not
 measured here: torchvision is no dependency). Forward + backward is timed for ``ours`` and ``conv2d``.
 
-Times are medians over ``torch.utils.benchmark`` blocks after warm-up, retaken (up to 8 times, after waiting
-for the machine to go idle) while other processes used more than 10% of the CPUs meanwhile; the peak memory
+Times are medians over ``torch.utils.benchmark`` blocks after warm-up, retaken (up to ``--max-tries`` times, 8 by
+default, after waiting for the machine to go idle) while other processes used more than 10% of the CPUs meanwhile;
+the record keeps that foreign share, so a run on a busy shared machine says so; the peak memory
 is the peak RSS of a fresh subprocess during one call above its RSS before it. Writes
 ``benchmarks/results/deform_conv.json``::
 
     python benchmarks/bench_deform_conv.py            # about 2 minutes on 2 idle cores
     python benchmarks/bench_deform_conv.py --quick    # smaller sizes, no subprocess memory runs
+    python benchmarks/bench_deform_conv.py --max-tries 1   # a machine that never goes idle: no waiting
 """
 
 from __future__ import annotations
@@ -128,21 +130,24 @@ def _wait_until_idle(max_wait_s=300.0, quiet_s=3):
         quiet = quiet + 1 if (busy1 - busy0) / os.cpu_count() < 0.05 else 0
 
 
-def guarded(run, max_tries=8, max_foreign=0.1):
+MAX_TRIES = 8  # set from --max-tries
+
+
+def guarded(run, max_foreign=0.1):
     """Repeat ``run()`` while other processes took more than ``max_foreign`` of the CPUs meanwhile.
 
     On a shared machine a busy neighbour slows every OpenMP barrier by a scheduler time slice, which
     would otherwise be measured as our cost. Between tries it waits for the machine to go idle. The
     record keeps the foreign share of the kept try.
     """
-    for _ in range(max_tries):
+    for attempt in range(MAX_TRIES):
         busy0, own0 = _cpu_seconds()
         start = time.perf_counter()
         result = run()
         wall = time.perf_counter() - start
         busy1, own1 = _cpu_seconds()
         foreign = max(0.0, (busy1 - busy0) - (own1 - own0)) / (wall * os.cpu_count())
-        if foreign <= max_foreign:
+        if foreign <= max_foreign or attempt == MAX_TRIES - 1:
             break
         _wait_until_idle()
     return result | {"foreign_cpu_share": round(foreign, 3)}
@@ -221,20 +226,25 @@ def machine():
         "torch": torch.__version__,
         "load_average_1_5_15": list(os.getloadavg()),
         # Allocator settings change the page-fault share of fresh large tensors (see the report).
-        "env": {k: os.environ[k] for k in ("THP_MEM_ALLOC_ENABLE", "LD_PRELOAD", "OMP_NUM_THREADS") if k in os.environ},
+        "env": {k: os.environ[k] for k in ("THP_MEM_ALLOC_ENABLE", "LD_PRELOAD", "OMP_NUM_THREADS", "OMP_WAIT_POLICY")
+                if k in os.environ},
     }
 
 
 def main():
+    global MAX_TRIES
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--min-run-time", type=float, default=1.0, help="seconds per measurement")
     parser.add_argument("--repeats", type=int, default=5, help="runs of the 45-call sequence")
     parser.add_argument("--quick", action="store_true", help="two small sizes, no memory or 45-call runs")
+    parser.add_argument("--max-tries", type=int, default=MAX_TRIES,
+                        help="measurements per statement while other processes load the CPUs (then the last is kept)")
     parser.add_argument("--output", type=Path, default=RESULTS)
     parser.add_argument("--_peak", nargs=3, help=argparse.SUPPRESS)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    MAX_TRIES = max(1, args.max_tries)
     if args._peak:
         method, height, width = args._peak
         _peak_child(method, int(height), int(width))
@@ -242,7 +252,8 @@ def main():
 
     torch.manual_seed(0)
     sizes = [(64, 80), (128, 160)] if args.quick else SIZES
-    record = {"machine": machine(), "threads": args.threads, "channels": CHANNELS, "kernel": 3, "batch": 1,
+    record = {"machine": machine(), "threads": args.threads, "max_tries": MAX_TRIES, "channels": CHANNELS,
+              "kernel": 3, "batch": 1,
               "offset_std_px": 0.6, "forward": [], "forward_backward": []}
     with torch.no_grad():
         x, offset, mask, weight, bias = make_inputs(*sizes[0])

@@ -15,11 +15,19 @@ bilinear-times-mask weights (``per_sample_weights``), so the interpolated, modul
 Corner positions are computed exactly as torchvision does (no normalised ``grid_sample`` coordinates, so
 integer sample positions stay integer and the offset gradient there is the same one-sided difference).
 Chunks bound the temporaries; the backward pass recomputes each chunk instead of storing the columns.
+
+On CUDA, where torchvision happens to be installed (it is no dependency), its fused ``deform_conv2d``
+kernel runs instead: the same sampling rule and offset layout, forward and backward, tested against
+this implementation for the same result.
 """
 
 from __future__ import annotations
 
+import functools
+import importlib.util
+import logging
 import math
+from collections.abc import Callable
 from typing import NamedTuple
 
 import torch
@@ -31,10 +39,14 @@ from geomvs.checks import check_finite, check_shapes
 
 __all__ = ["modulated_deform_conv2d", "DeformConv2d"]
 
+_LOG = logging.getLogger(__name__)
+
 # Sampled values (K * C per output pixel) gathered per chunk: 2**21 is 8 MB in float32, about the
 # fastest on a 2-core CPU (the working set stays in cache; larger chunks also pay page faults).
 _CHUNK_ELEMENTS = 1 << 21
 _BORDER = 2  # zero rows/columns around the table: a sample fully outside reads two zero pixels
+# torchvision computes sample positions in the input dtype: half precision would move them (see _position_dtype).
+_TORCHVISION_DTYPES = (torch.float32, torch.float64)
 
 
 class _Layout(NamedTuple):
@@ -257,6 +269,19 @@ class _ModulatedDeformConv2d(torch.autograd.Function):
         return grad_input, grad_offset, grad_mask, grad_weight, grad_bias, None
 
 
+@functools.cache
+def _torchvision_deform_conv2d() -> Callable[..., torch.Tensor] | None:
+    """``torchvision.ops.deform_conv2d`` where torchvision is installed and loads, else None."""
+    if importlib.util.find_spec("torchvision") is None:
+        return None
+    try:
+        from torchvision.ops import deform_conv2d
+    except (ImportError, RuntimeError) as error:  # RuntimeError: a torchvision built for another torch
+        _LOG.info("torchvision does not load (%s); deformable convolution stays in PyTorch", error)
+        return None
+    return deform_conv2d
+
+
 def _autocast_dtype(device_type: str) -> torch.dtype | None:
     """The dtype ``torch.autocast`` casts convolutions to on this device type, or None outside autocast."""
     if hasattr(torch, "get_autocast_dtype"):  # torch >= 2.4
@@ -282,7 +307,8 @@ def modulated_deform_conv2d(
     """Modulated deformable 2-D convolution (DCNv2), torchvision's ``deform_conv2d`` with a mask.
 
     Differentiable in input, offset, mask, weight and bias (first order). Runs on any device and
-    floating dtype of the inputs; sample positions are computed in at least float32.
+    floating dtype of the inputs; sample positions are computed in at least float32. On CUDA with
+    torchvision installed (float32/64), torchvision's kernel computes it; ``chunk_rows`` then has no effect.
 
     Args:
         input: shape `(B, C, H, W)`: features.
@@ -343,6 +369,10 @@ def modulated_deform_conv2d(
         chunk_rows = max(1, _CHUNK_ELEMENTS // (out_w * kh * kw * input.shape[1]))
     elif not isinstance(chunk_rows, int) or chunk_rows < 1:
         raise ValueError(f"chunk_rows: expected a positive int or None, got {chunk_rows!r}")
+    if input.is_cuda and input.dtype in _TORCHVISION_DTYPES:
+        fused = _torchvision_deform_conv2d()
+        if fused is not None:
+            return fused(input, offset, weight, bias, stride=stride, padding=padding, dilation=dilation, mask=mask)
     layout = _Layout(stride, padding, dilation, (kh, kw), (out_h, out_w), chunk_rows)
     return _ModulatedDeformConv2d.apply(input, offset, mask, weight, bias, layout)
 

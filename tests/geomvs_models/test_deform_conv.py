@@ -8,6 +8,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from geomvs_models import deform_conv
 from geomvs_models.deform_conv import DeformConv2d, modulated_deform_conv2d
 
 DTYPE = torch.float64
@@ -278,6 +279,64 @@ def test_cuda_matches_cpu():
     out_gpu.square().sum().backward()
     for a, b in zip(leaves_cpu, leaves_gpu):
         torch.testing.assert_close(b.grad.cpu(), a.grad)
+
+
+def _spy_on_torchvision(monkeypatch):
+    """Calls of torchvision's kernel from modulated_deform_conv2d, counted (so a test knows it ran)."""
+    fused, calls = deform_conv._torchvision_deform_conv2d(), []
+
+    def spy(*args, **kwargs):
+        calls.append(kwargs)
+        return fused(*args, **kwargs)
+
+    monkeypatch.setattr(deform_conv, "_torchvision_deform_conv2d", lambda: spy)
+    return calls
+
+
+def test_torchvision_path_only_on_cuda(monkeypatch):
+    # Whether or not torchvision is installed: on the CPU the PyTorch implementation runs.
+    calls = []
+    monkeypatch.setattr(deform_conv, "_torchvision_deform_conv2d", lambda: lambda *args, **kwargs: calls.append(1))
+    case = random_case(seed=22)
+    out = modulated_deform_conv2d(*case)
+    assert not calls
+    torch.testing.assert_close(out, naive_deform_conv(*case))
+
+
+needs_cuda_torchvision = pytest.mark.skipif(
+    not torch.cuda.is_available() or deform_conv._torchvision_deform_conv2d() is None,
+    reason="needs CUDA and torchvision",
+)
+
+
+@needs_cuda_torchvision
+@pytest.mark.parametrize("stride, padding, dilation", [(1, 1, 1), (2, 1, 1), (1, 2, 2)])
+def test_cuda_torchvision_path_matches_pytorch_path(monkeypatch, stride, padding, dilation):
+    case = random_case(batch=2, channels=8, height=12, width=14, out_ch=6, stride=stride, padding=padding,
+                       dilation=dilation, offset_scale=2.0, seed=20)
+    options = {"stride": stride, "padding": padding, "dilation": dilation}
+    fused_leaves = [t.cuda().requires_grad_() for t in case]
+    torch_leaves = [t.cuda().requires_grad_() for t in case]
+    calls = _spy_on_torchvision(monkeypatch)
+    fused = modulated_deform_conv2d(*fused_leaves, **options)
+    assert len(calls) == 1
+    monkeypatch.setattr(deform_conv, "_torchvision_deform_conv2d", lambda: None)
+    ours = modulated_deform_conv2d(*torch_leaves, **options)
+    torch.testing.assert_close(fused, ours)
+    grad = torch.randn_like(ours)
+    fused.backward(grad)
+    ours.backward(grad)
+    for name, a, b in zip(("input", "offset", "mask", "weight", "bias"), fused_leaves, torch_leaves):
+        torch.testing.assert_close(a.grad, b.grad, msg=lambda m, name=name: f"{name}: {m}")
+
+
+@needs_cuda_torchvision
+def test_cuda_torchvision_path_gradcheck(monkeypatch):
+    case = random_case(batch=1, channels=2, height=4, width=5, out_ch=2, offset_scale=1.0, seed=21)
+    leaves = tuple(t.cuda().requires_grad_() for t in case)
+    calls = _spy_on_torchvision(monkeypatch)
+    assert torch.autograd.gradcheck(modulated_deform_conv2d, leaves, eps=1e-6, atol=1e-6)
+    assert calls
 
 
 # --- exceptions --------------------------------------------------------------------------------
