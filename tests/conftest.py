@@ -1,8 +1,12 @@
-"""Shared fixtures: dtypes and a tiny multi-view rig with known cameras."""
+"""Shared fixtures: dtypes, a tiny multi-view rig with known cameras, and torchrun with gloo processes."""
 
 from __future__ import annotations
 
 import math
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -168,3 +172,34 @@ def cv2_linear_resize():
 def official_confidence():
     """``official_confidence(conf1, conf2, conf3)``: the confidence the official ``test.py`` saves (numpy maps)."""
     return _official_confidence
+
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _torchrun(*args: str, processes: int = 2, check: bool = True) -> subprocess.CompletedProcess:
+    """``torchrun --standalone --nproc_per_node {processes} {args}`` on this checkout: CPU processes, one thread each.
+
+    Args:
+        args: what torchrun runs, e.g. ``"-m", "geomvs", "train", ...`` or a script and its arguments.
+        processes: the processes (gloo on the CPU unless the command picks a GPU).
+        check: fail the test, with the end of both outputs, unless every process ends with status 0.
+
+    Returns:
+        The finished run (text stdout and stderr, every process's together).
+    """
+    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(processes),
+               *args]
+    # the checkout first: a script's own folder, not the working directory, starts its sys.path
+    path = os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": path}
+    done = subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    if check:
+        assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    return done
+
+
+@pytest.fixture
+def torchrun():
+    """:func:`_torchrun`: run a command under torchrun, as several processes of one machine."""
+    return _torchrun

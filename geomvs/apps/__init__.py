@@ -4,6 +4,8 @@
 - :mod:`geomvs.apps.cli`: the ``geomvs`` command (``python -m geomvs``).
 - :mod:`geomvs.apps.demo`: the README's main job, a synthetic scene reconstructed and scored end to end.
 - :mod:`geomvs.apps.pipeline`: ``predict`` over a data set in the official output layout, and ``fuse``.
+- :mod:`geomvs.apps.distributed`: one process or several under ``torchrun``: the device, the process group, rank 0's
+  decisions shared with every process.
 - :mod:`geomvs.apps.evaluate`: ``evaluate``, point clouds and depth maps against ground truth.
 - :mod:`geomvs.apps.visualize`: pictures: previews with colorbars, error panels, point clouds seen obliquely.
 - :mod:`geomvs.apps.rendering`: point clouds drawn by a camera: z-buffer splats, normals, shading, orbit cameras.

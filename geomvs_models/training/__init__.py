@@ -21,8 +21,9 @@ scores the finest stage's depth on a held-out scan list after every epoch into `
 
 Modules, one concern each: ``config`` (:class:`TrainConfig`), ``schedule`` (the learning rate),
 ``sampler`` (the epoch order), ``checkpoint`` (checkpoint files, read and written), ``log`` (the JSONL
-logs), ``curve`` (the loss-curve PNG), ``distributed`` (device, process group, DDP and the training
-step), ``validation`` and ``loop`` (:func:`train`).
+logs), ``curve`` (the loss-curve PNG), ``distributed`` (DDP, batches on the device and the training
+step; the device and the process group are :mod:`geomvs.apps.distributed`'s), ``validation`` and
+``loop`` (:func:`train`).
 """
 
 from geomvs_models.training.checkpoint import (

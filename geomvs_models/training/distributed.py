@@ -1,91 +1,25 @@
-"""One process or several (``torch.distributed``): the device, the process group, DDP, and the training step.
+"""Training in one process or several (``torch.distributed``): DDP, batches on the device, and the training step.
 
 Under ``torchrun`` (``WORLD_SIZE`` > 1) every process trains a ``DistributedDataParallel`` copy of the
-model on its share of each batch order: gloo on CPU, NCCL on GPU (one GPU per process, ``LOCAL_RANK``).
+model on its share of each batch order: gloo on CPU, NCCL on GPU (one GPU per process, ``LOCAL_RANK``;
+the device and the process group are :mod:`geomvs.apps.distributed`'s, which ``predict`` and ``fuse`` share).
 DDP averages the gradients; the step agrees on the loss's finiteness and on the logged loss (the mean)
 over all processes, so every process raises or steps together.
 """
 
 from __future__ import annotations
 
-import contextlib
-import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 
 import torch
 import torch.distributed as dist
 
+from geomvs.apps.distributed import world_size
 from geomvs_models.losses import transmvsnet_loss
 from geomvs_models.training.config import STAGES
 from geomvs_models.transmvsnet import StageOutput, TransMVSNetOutput
 
-__all__ = ["world_size", "rank", "select_device", "process_group", "distributed_model", "to_device",
-           "from_official_dict", "training_step"]
-
-
-def world_size() -> int:
-    """The number of processes of the ``torch.distributed`` group (1 without one)."""
-    return dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
-
-
-def rank() -> int:
-    """This process's rank in the ``torch.distributed`` group (0 without one)."""
-    return dist.get_rank() if world_size() > 1 else 0
-
-
-def select_device(device: str | None, world: int, *, precision: str = "fp32") -> torch.device:
-    """The device a process trains on, made CUDA's current device when it is one.
-
-    Args:
-        device: ``"cpu"``, ``"cuda"``... (None: CUDA when available; with several processes,
-            ``cuda:LOCAL_RANK``).
-        world: the number of processes (``WORLD_SIZE``).
-        precision: ``TrainConfig.precision``.
-
-    Returns:
-        The device.
-
-    Raises:
-        ValueError: ``"fp16"`` on a device other than CUDA, or CUDA asked for where there is none.
-    """
-    if device is not None:
-        chosen = torch.device(device)
-    elif torch.cuda.is_available():
-        chosen = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")) if world > 1 else 0)
-    else:
-        chosen = torch.device("cpu")
-    if chosen.type == "cuda":
-        if not torch.cuda.is_available():
-            raise ValueError(f"device: {device}: CUDA is not available on this machine; use cpu")
-        if chosen.index is None:
-            # set_device needs an index: each process takes its own GPU under torchrun, else the current one.
-            index = int(os.environ.get("LOCAL_RANK", "0")) if world > 1 else torch.cuda.current_device()
-            chosen = torch.device("cuda", index)
-        torch.cuda.set_device(chosen)
-    if precision == "fp16" and chosen.type != "cuda":
-        raise ValueError(f"precision: fp16 needs a CUDA device (got {chosen}); use bf16 on CPU")
-    return chosen
-
-
-@contextlib.contextmanager
-def process_group(world: int, device: torch.device, *, backend: str | None = None) -> Iterator[None]:
-    """Join the process group for the duration of the block when ``world`` > 1 and none is set up yet.
-
-    The group is left as it was found: one joined here is destroyed on exit, one set up by the caller kept.
-
-    Args:
-        world: the number of processes (``WORLD_SIZE``).
-        device: this process's device.
-        backend: the ``torch.distributed`` backend (None: NCCL on CUDA, gloo otherwise).
-    """
-    joined = world > 1 and not dist.is_initialized()
-    if joined:
-        dist.init_process_group(backend or ("nccl" if device.type == "cuda" else "gloo"))
-    try:
-        yield
-    finally:
-        if joined:
-            dist.destroy_process_group()
+__all__ = ["distributed_model", "to_device", "from_official_dict", "training_step"]
 
 
 def distributed_model(model: torch.nn.Module) -> torch.nn.Module:

@@ -29,6 +29,7 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader
 
+from geomvs.apps.distributed import process_group, rank, select_device, world_size
 from geomvs.apps.records import output_lock
 from geomvs.data import DTUTrainDataset
 from geomvs.io.atomic import remove_stale_temporaries
@@ -39,15 +40,7 @@ from geomvs_models.training.checkpoint import (
 )
 from geomvs_models.training.config import TrainConfig
 from geomvs_models.training.curve import save_loss_curve
-from geomvs_models.training.distributed import (
-    distributed_model,
-    process_group,
-    rank,
-    select_device,
-    to_device,
-    training_step,
-    world_size,
-)
+from geomvs_models.training.distributed import distributed_model, to_device, training_step
 from geomvs_models.training.log import append_log, read_log, truncate_log
 from geomvs_models.training.run_options import RUN_OPTIONS, write_run_options
 from geomvs_models.training.sampler import EpochSampler
@@ -112,7 +105,9 @@ def train(config: TrainConfig, *, resume: bool = False, overwrite: bool = False)
             for path in remove_stale_temporaries(config.out):
                 _log.info("removed %s, left by an interrupted save", path)
         world = int(os.environ.get("WORLD_SIZE", "1"))
-        device = select_device(config.device, world, precision=config.precision)
+        device = select_device(config.device, world)
+        if config.precision == "fp16" and device.type != "cuda":
+            raise ValueError(f"precision: fp16 needs a CUDA device (got {device}); use bf16 on CPU")
         # CUDA has ops without a deterministic kernel (and cuBLAS needs CUBLAS_WORKSPACE_CONFIG): warn there
         with (process_group(world, device, backend=config.backend),
               _deterministic_algorithms(config.deterministic, warn_only=device.type != "cpu")):

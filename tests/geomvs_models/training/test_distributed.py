@@ -10,9 +10,6 @@ A run stopped after one step and resumed must end with the weights of the uninte
 from __future__ import annotations
 
 import math
-import os
-import subprocess
-import sys
 
 import pytest
 import torch
@@ -94,15 +91,10 @@ def two_rank_data(tmp_path_factory):
                                raw_size=(128, 160), num_points=5000, num_lights=1, test_light=0)
 
 
-def _torchrun(data, out, *extra):
-    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-               "-m", "geomvs", "train", "--data", str(data.training_root), "--list",
-               str(data.train_list), "--out", str(out), "--nviews", "3", "--crop", *map(str, CROP),
-               "--batch-size", "1", "--lights", "0", "--seed", str(SEED), "--device", "cpu", "--quiet", *extra]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
-    return done
+def _train(torchrun, data, out, *extra):
+    return torchrun("-m", "geomvs", "train", "--data", str(data.training_root), "--list", str(data.train_list),
+                    "--out", str(out), "--nviews", "3", "--crop", *map(str, CROP), "--batch-size", "1", "--lights",
+                    "0", "--seed", str(SEED), "--device", "cpu", "--quiet", *extra)
 
 
 def _reference_first_moment(data) -> list[torch.Tensor]:
@@ -123,8 +115,8 @@ def _reference_first_moment(data) -> list[torch.Tensor]:
     return [optimizer.state[p]["exp_avg"] for p in model.parameters()]
 
 
-def test_two_gloo_processes_average_gradients_and_resume_exactly(two_rank_data, tmp_path):
-    _torchrun(two_rank_data, tmp_path / "resumed", "--max-steps", "1")
+def test_two_gloo_processes_average_gradients_and_resume_exactly(two_rank_data, tmp_path, torchrun):
+    _train(torchrun, two_rank_data, tmp_path / "resumed", "--max-steps", "1")
     first = torch.load(tmp_path / "resumed" / "last.ckpt", weights_only=True)
     assert first["step"] == 1
     assert not any(key.startswith("module.") for key in first["model"])
@@ -140,8 +132,8 @@ def test_two_gloo_processes_average_gradients_and_resume_exactly(two_rank_data, 
         error = float((moments[index]["exp_avg"] - expected).abs().max())
         assert error <= tolerance, f"parameter {index} {tuple(expected.shape)}: exp_avg off by {error:.3g}"
 
-    _torchrun(two_rank_data, tmp_path / "resumed", "--max-steps", "2", "--resume")
-    _torchrun(two_rank_data, tmp_path / "straight", "--max-steps", "2")
+    _train(torchrun, two_rank_data, tmp_path / "resumed", "--max-steps", "2", "--resume")
+    _train(torchrun, two_rank_data, tmp_path / "straight", "--max-steps", "2")
     straight = torch.load(tmp_path / "straight" / "last.ckpt", weights_only=True)
     resumed = torch.load(tmp_path / "resumed" / "last.ckpt", weights_only=True)
     assert straight["step"] == resumed["step"] == 2
@@ -150,27 +142,3 @@ def test_two_gloo_processes_average_gradients_and_resume_exactly(two_rank_data, 
     logs = [read_log(tmp_path / run / "log.jsonl") for run in ("straight", "resumed")]
     assert [entry["step"] for entry in logs[0]] == [1, 2]  # rank 0 alone writes
     assert [entry["loss"] for entry in logs[1]] == pytest.approx([entry["loss"] for entry in logs[0]], abs=1e-6)
-
-
-@pytest.mark.parametrize(("device", "world", "local_rank", "expected"),
-                         [("cuda", 1, None, 0), ("cuda", 2, "1", 1), ("cuda:1", 1, None, 1)])
-def test_a_cuda_device_without_an_index_gets_one(monkeypatch, device, world, local_rank, expected):
-    """``--device cuda`` names no index, which ``torch.cuda.set_device`` needs (simulated: no GPU here)."""
-    from geomvs_models.training import distributed
-
-    chosen_by_torch = []
-    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
-    monkeypatch.setattr(torch.cuda, "current_device", lambda: 0)
-    monkeypatch.setattr(torch.cuda, "set_device", chosen_by_torch.append)
-    if local_rank is not None:
-        monkeypatch.setenv("LOCAL_RANK", local_rank)
-    chosen = distributed.select_device(device, world)
-    assert chosen == torch.device("cuda", expected) and chosen_by_torch == [chosen]
-
-
-def test_cuda_where_there_is_none_is_one_message(monkeypatch):
-    from geomvs_models.training import distributed
-
-    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
-    with pytest.raises(ValueError, match="device: cuda: CUDA is not available on this machine"):
-        distributed.select_device("cuda", 1)
