@@ -317,19 +317,26 @@ def _predict(args: argparse.Namespace, registry: Registry) -> int:
 
     import torch
 
+    from geomvs.apps.distributed import rank, torchrun_processes, world_size
     from geomvs.apps.pipeline import predict_dataset
 
     began = time.perf_counter()
     if args.device is None:
         args.device = "cuda" if torch.cuda.is_available() else "cpu"
     check_device(args.device)
-    estimator = _build(registry, args.estimator, args, "predict")
-    dataset = _dataset(args)
-    folders = predict_dataset(dataset, estimator, args.out, settings=_predict_settings(args, registry),
-                              overwrite=args.overwrite, progress=not args.quiet,
-                              depth_units="mm" if args.layout == "dtu-test" else "scene units")
-    print(f"geomvs predict: {len(dataset)} view(s) of {len(folders)} scan(s) ({', '.join(f.name for f in folders)}) "
-          f"under {args.out} in {time.perf_counter() - began:.1f} s; next: geomvs fuse --out {args.out}")
+    # under torchrun: one process per GPU (cuda:LOCAL_RANK), each predicting its share of the views
+    with torchrun_processes(args.device) as device:
+        args.device = str(device)
+        estimator = _build(registry, args.estimator, args, "predict")
+        dataset = _dataset(args)
+        folders = predict_dataset(dataset, estimator, args.out, settings=_predict_settings(args, registry),
+                                  overwrite=args.overwrite, progress=not args.quiet,
+                                  depth_units="mm" if args.layout == "dtu-test" else "scene units")
+        processes = f" by {world_size()} processes" if world_size() > 1 else ""
+        if rank() == 0:
+            print(f"geomvs predict: {len(dataset)} view(s) of {len(folders)} scan(s) "
+                  f"({', '.join(f.name for f in folders)}) under {args.out}{processes} in "
+                  f"{time.perf_counter() - began:.1f} s; next: geomvs fuse --out {args.out}")
     return 0
 
 
@@ -355,6 +362,7 @@ def _estimator_settings(args: argparse.Namespace, registry: Registry, name: str)
 def _fuse(args: argparse.Namespace) -> int:
     import time
 
+    from geomvs.apps.distributed import gather, rank, torchrun_processes, world_size
     from geomvs.apps.pipeline import fuse_output
 
     began = time.perf_counter()
@@ -365,17 +373,27 @@ def _fuse(args: argparse.Namespace) -> int:
     else:
         options = {"conf_threshold": args.conf_threshold, "min_views": args.min_views}
         filters = f"--conf-threshold {args.conf_threshold}, --min-views {args.min_views}"
-    result = fuse_output(args.out, method=args.method, overwrite=args.overwrite, progress=not args.quiet, **options)
-    for path in result.written:
-        print(path)
-    if args.gipuma_input:
-        from geomvs.apps.gipuma_input import write_gipuma_input
+    # fusion runs on the CPU; under torchrun each process fuses its share of the scans (gloo, on any machine)
+    with torchrun_processes("cpu", backend="gloo"):
+        lead = rank() == 0
+        result = fuse_output(args.out, method=args.method, overwrite=args.overwrite, progress=not args.quiet,
+                             **options)
+        for path in result.written if lead else ():
+            print(path)
+        if args.gipuma_input:
+            from geomvs.apps.gipuma_input import write_gipuma_input
 
-        for path in result.written:
-            folder = write_gipuma_input(path.with_suffix(""), path.with_suffix("") / "gipuma_input",
-                                        prob_threshold=args.prob_threshold, disp_threshold=args.disp_threshold,
-                                        num_consistent=args.num_consistent)
-            print(f"{folder} (run {folder / 'fusibile.sh'} with the official binary)")
+            notes = {}
+            for path in result.written[rank()::world_size()]:  # this process's share
+                folder = write_gipuma_input(path.with_suffix(""), path.with_suffix("") / "gipuma_input",
+                                            prob_threshold=args.prob_threshold, disp_threshold=args.disp_threshold,
+                                            num_consistent=args.num_consistent)
+                notes[path] = f"{folder} (run {folder / 'fusibile.sh'} with the official binary)"
+            notes = {path: note for share in gather(notes) for path, note in share.items()}
+            for path in result.written if lead else ():
+                print(notes[path])
+    if not lead:
+        return 2 if result.empty else 0
     print(f"geomvs fuse: {len(result.written)} point cloud(s) under {args.out} in {time.perf_counter() - began:.1f} s")
     if result.empty:
         print(f"geomvs fuse: {', '.join(result.empty)}: no pixel passed the filters ({args.method}, {filters}), no "
@@ -540,7 +558,8 @@ def build_parser(registry: Registry, argv: list[str] | None = None) -> argparse.
         "predict",
         help="estimate the depth of every view of a data set (PFM depth + confidence, PNG previews)",
         description="Run a depth estimator over a data set in a published layout and write, per scan, "
-        "depth_est/, confidence/, cams/, images/, preview/ and pair.txt (the official TransMVSNet layout).",
+        "depth_est/, confidence/, cams/, images/, preview/ and pair.txt (the official TransMVSNet layout). Under "
+        "torchrun each process predicts its share of the views, and the output is one process's.",
         epilog=f"Estimators: {listing}. Each has its own options: geomvs predict --estimator NAME --help.",
     )
     predict.add_argument("--data", required=True, help="data set root")
@@ -556,7 +575,8 @@ def build_parser(registry: Registry, argv: list[str] | None = None) -> argparse.
                          help="resize to fit this height (multiple of 32; default: the images' own, floored to 32)")
     predict.add_argument("--max-w", type=int, default=None,
                          help="resize to fit this width (multiple of 32; default: the images' own, floored to 32)")
-    predict.add_argument("--device", help="cpu, cuda, cuda:1, ... (default: cuda when available)")
+    predict.add_argument("--device", help="cpu, cuda, cuda:1, ... (default: cuda when available); under torchrun, "
+                         "cuda is each process's own GPU, cuda:LOCAL_RANK")
     predict.add_argument("--overwrite", action="store_true",
                          help="replace scans predicted with other settings (without it they are refused; a rerun "
                          "with the same settings continues where it stopped)")
@@ -573,7 +593,7 @@ def build_parser(registry: Registry, argv: list[str] | None = None) -> argparse.
         description="Filter each scan's depth maps by photometric confidence and geometric consistency across "
         "the views of its pair.txt (or, with --method gipuma, by fusibile's rules across every view), and fuse what "
         "passes into {out}/{scan}.ply (coloured points, in the cameras' units). A scan predict did not finish, or "
-        "one whose files are of several runs, is refused.",
+        "one whose files are of several runs, is refused. Under torchrun each process fuses its share of the scans.",
     )
     fuse.add_argument("--out", required=True, help="the folder predict wrote")
     fuse.add_argument("--method", choices=["geometric", "dynamic", "gipuma"], default="geometric",

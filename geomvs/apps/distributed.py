@@ -109,7 +109,8 @@ def lead_decides(decide: Callable[[], T]) -> T:
 
     Every process returns rank 0's result, or raises its exception (a copy of the same type and message), so
     that a refusal ends every process with the same error instead of leaving the others waiting. It is also a
-    barrier: no process returns before rank 0 has decided.
+    barrier both ways: rank 0 decides once every process has called it (so it sees their files), and no
+    process returns before rank 0 has decided.
 
     Args:
         decide: what rank 0 does; its result and exceptions must pickle.
@@ -119,6 +120,7 @@ def lead_decides(decide: Callable[[], T]) -> T:
     """
     if world_size() == 1:
         return decide()
+    dist.barrier()
     outcome: list = [None, None]
     if rank() == 0:
         try:

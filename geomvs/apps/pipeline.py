@@ -22,6 +22,7 @@ cameras, the first and last depth sample), once for every estimator.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import shutil
 from collections.abc import Mapping, Sequence
@@ -32,6 +33,7 @@ import numpy as np
 import torch
 
 from geomvs._optional import progress_bar, require
+from geomvs.apps.distributed import gather, lead_decides, rank, world_size
 from geomvs.apps.estimators import Estimator
 from geomvs.apps.records import as_json, differences, output_lock, read_record, write_record
 from geomvs.apps.visualize import cloud_panels, depth_panels, error_panels, save_panels, save_png
@@ -87,6 +89,13 @@ def predict_dataset(
     without a manifest, is refused before any work starts unless ``overwrite``, which first removes that
     scan's earlier outputs (its fused cloud included). ``{out}/.geomvs.lock`` keeps a second run out meanwhile.
 
+    Under ``torch.distributed`` (``torchrun``; call it from every process) each process predicts every
+    ``world_size``-th view still to do. Rank 0 alone holds the lock, checks and writes the manifests (a refusal
+    is raised by every process); each process records the views it finished in its own
+    ``{scan}/manifest.rank{R}.json``, and rank 0 merges those into the manifests (and removes them) once every
+    process is done, so the output is what one process writes. A rerun, with any number of processes, also
+    skips the views of those journals.
+
     Args:
         dataset: yields official-layout samples (``imgs``, ``proj_matrices``, ``depth_values``,
             ``filename`` ``"{scan}/{}/{ref:08d}{}"``, ``view_ids``), e.g. the loaders of :mod:`geomvs.data`; its
@@ -97,7 +106,8 @@ def predict_dataset(
         settings: what identifies the run's results (JSON values: estimator, its options, checkpoint digest,
             data set options); the command line records every option that changes a depth map.
         overwrite: replace scans predicted with other settings instead of refusing them.
-        progress: show a progress bar, labelled "predict {scan}" (a string replaces "predict", e.g. the method).
+        progress: show a progress bar, labelled "predict {scan}" (a string replaces "predict", e.g. the method);
+            rank 0's only, under torch.distributed.
         depth_units: the units of the data set's depths, on the previews' colorbars (``"mm"`` for DTU).
 
     Returns:
@@ -117,25 +127,33 @@ def predict_dataset(
         _scan_folder(out, scan)
         plan.setdefault(scan, []).append((index, ref))
         pairs.setdefault(scan, []).append(selection.get((scan, ref)) or ViewPair(ref, used, [1.0] * len(used)))
-    with output_lock(out, "predict"):
-        states = {scan: _scan_state(out, scan, [ref for _, ref in views], settings, overwrite)
-                  for scan, views in plan.items()}  # every scan checked before any is touched
-        done: dict[str, list[int]] = {}
-        sizes: dict[str, dict[str, list[int]]] = {}
-        for scan, (record, kept) in states.items():
-            if record is None:
-                _remove_outputs(out, scan)
-            done[scan] = kept
-            sizes[scan] = {view: size for view, size in (record or {}).get("sizes", {}).items() if int(view) in kept}
-            _write_manifest(out, scan, settings, [ref for _, ref in plan[scan]], kept, sizes[scan])
-            write_pair_txt(out / scan / "pair.txt", pairs[scan])
+    expected = {scan: [ref for _, ref in views] for scan, views in plan.items()}
+    world, me = world_size(), rank()
+    with contextlib.ExitStack() as held:
+
+        def start() -> dict[str, tuple[list[int], dict[str, list[int]]]]:
+            held.enter_context(output_lock(out, "predict"))
+            states = {scan: _scan_state(out, scan, expected[scan], settings, overwrite)
+                      for scan in plan}  # every scan checked before any is touched
+            for scan, (record, kept, sizes) in states.items():
+                if record is None:
+                    _remove_outputs(out, scan)
+                _write_manifest(out, scan, settings, expected[scan], kept, sizes)
+                _remove_journals(out / scan)  # merged into the manifest just written
+                write_pair_txt(out / scan / "pair.txt", pairs[scan])
+            return {scan: (kept, sizes) for scan, (_, kept, sizes) in states.items()}
+
+        started = lead_decides(start)  # rank 0 holds the lock and checks; every process gets its verdict
+        done = {scan: list(kept) for scan, (kept, _) in started.items()}
+        sizes = {scan: dict(kept_sizes) for scan, (_, kept_sizes) in started.items()}
         todo = [index for scan, views in plan.items() for index, ref in views if ref not in done[scan]]
         skipped = len(dataset) - len(todo)
-        if skipped:
+        if skipped and me == 0:
             log.info("%s: %d view(s) already predicted with these settings, skipped", out, skipped)
-        loader = torch.utils.data.DataLoader(torch.utils.data.Subset(dataset, todo), batch_size=1, shuffle=False)
+        mine = todo[me::world]  # this process's share; every view's files are its alone
+        loader = torch.utils.data.DataLoader(torch.utils.data.Subset(dataset, mine), batch_size=1, shuffle=False)
         label = progress if isinstance(progress, str) else "predict"
-        bar = progress_bar(loader, desc=label, unit="view", disable=not progress, total=len(todo))
+        bar = progress_bar(loader, desc=label, unit="view", disable=not progress or me != 0, total=len(mine))
         for batch in bar:
             filename = batch["filename"][0]
             scan, ref = filename.split("/")[0], int(batch["view_ids"][0, 0])
@@ -146,7 +164,12 @@ def predict_dataset(
             done[scan].append(ref)
             if hasattr(dataset, "image_size"):
                 sizes[scan][str(ref)] = [*dataset.image_size(scan, ref), *depth.shape[-2:]]
-            _write_manifest(out, scan, settings, [r for _, r in plan[scan]], done[scan], sizes[scan])
+            if world == 1:
+                _write_manifest(out, scan, settings, expected[scan], done[scan], sizes[scan])
+            else:  # one writer per file: each process records the views it predicted in its own journal
+                _write_journal(out / scan, me, world, settings, done[scan][len(started[scan][0]):], sizes[scan])
+        if world > 1:  # rank 0, once every process is done
+            lead_decides(lambda: _merge_journals(out, expected))
     return [out / scan for scan in plan]
 
 
@@ -155,6 +178,9 @@ MANIFEST = "manifest.json"
 
 FUSION_RECORD = "fusion.json"
 """Each fused scan's record, in its scan folder (see :func:`fuse_output`)."""
+
+_JOURNAL = "manifest.rank{rank}.json"
+"""Under torchrun, the views a process predicted in this run (see :func:`predict_dataset`), beside the manifest."""
 
 _VIEW_FILES = {"depth_est": ".pfm", "confidence": ".pfm", "cams": "_cam.txt", "images": ".jpg", "preview": ".png"}
 
@@ -172,8 +198,11 @@ def _sample_views(dataset) -> list[tuple[str, int, list[int]]]:
 
 
 def _scan_state(out: Path, scan: str, expected: list[int], settings: dict, overwrite: bool
-                ) -> tuple[dict | None, list[int]]:
-    """``(manifest, views done)`` of a scan to continue, or ``(None, [])`` for one to start (afresh).
+                ) -> tuple[dict | None, list[int], dict[str, list[int]]]:
+    """``(manifest, views done, their sizes)`` of a scan to continue, or ``(None, [], {})`` for one to start afresh.
+
+    The views done are the manifest's and its journals' (an interrupted run of several processes) whose files
+    are all there.
 
     Raises:
         ValueError: the scan holds results of other settings or foreign depth maps, without ``overwrite``.
@@ -186,7 +215,7 @@ def _scan_state(out: Path, scan: str, expected: list[int], settings: dict, overw
             raise ValueError(f"{folder}: holds depth maps without {MANIFEST} (another tool's or an earlier "
                              f"geomvs's, e.g. {foreign[0].relative_to(out)}); pass --overwrite to replace them, or "
                              "choose another --out")
-        return None, []
+        return None, [], {}
     changed = differences(record.get("settings", {}), settings)
     if record.get("views") != expected:
         changed.append(f"reference views: {len(record.get('views') or [])} -> {len(expected)}")
@@ -194,9 +223,42 @@ def _scan_state(out: Path, scan: str, expected: list[int], settings: dict, overw
         if not overwrite:
             raise ValueError(f"{folder / MANIFEST}: predicted with other settings ({'; '.join(changed)}); pass "
                              "--overwrite to replace this scan's results, or choose another --out")
-        return None, []
-    kept = [ref for ref in record.get("done", []) if all(_view_path(folder, sub, ref).is_file() for sub in _VIEW_FILES)]
-    return record, kept
+        return None, [], {}
+    done, sizes = _with_journals(folder, record)
+    kept = [ref for ref in done if all(_view_path(folder, sub, ref).is_file() for sub in _VIEW_FILES)]
+    return record, kept, {view: size for view, size in sizes.items() if int(view) in kept}
+
+
+def _with_journals(folder: Path, record: dict) -> tuple[list[int], dict[str, list[int]]]:
+    """The views a scan's manifest and its journals of the same settings list as done, and their sizes."""
+    done, sizes = list(record.get("done", [])), dict(record.get("sizes", {}))
+    for path in sorted(folder.glob(_JOURNAL.format(rank="*"))):
+        journal = read_record(path)
+        if journal.get("settings") == record.get("settings"):
+            done += journal.get("done", [])
+            sizes.update(journal.get("sizes", {}))
+    return done, sizes
+
+
+def _merge_journals(out: Path, expected: dict[str, list[int]]) -> None:
+    """Each scan's journals merged into its manifest, then removed (rank 0, once every process is done)."""
+    for scan, views in expected.items():
+        record = read_record(out / scan / MANIFEST)
+        done, sizes = _with_journals(out / scan, record)
+        _write_manifest(out, scan, record["settings"], views, done, sizes)
+        _remove_journals(out / scan)
+
+
+def _write_journal(folder: Path, me: int, world: int, settings: dict, views: list[int],
+                   sizes: dict[str, list[int]]) -> None:
+    write_record(folder / _JOURNAL.format(rank=me), {
+        "command": "predict", "rank": me, "world": world, "settings": settings, "done": sorted(views),
+        "sizes": {str(view): sizes[str(view)] for view in views if str(view) in sizes}})
+
+
+def _remove_journals(folder: Path) -> None:
+    for path in folder.glob(_JOURNAL.format(rank="*")):
+        path.unlink(missing_ok=True)
 
 
 def _write_manifest(out: Path, scan: str, settings: dict, expected: list[int], done: list[int],
@@ -204,7 +266,8 @@ def _write_manifest(out: Path, scan: str, settings: dict, expected: list[int], d
     (out / scan).mkdir(parents=True, exist_ok=True)
     write_record(out / scan / MANIFEST, {
         "command": "predict", "geomvs": _version(), "settings": settings, "views": expected,
-        "done": sorted(set(done)), "complete": set(done) >= set(expected), "sizes": sizes,
+        "done": sorted(set(done)), "complete": set(done) >= set(expected),
+        "sizes": {str(view): sizes[str(view)] for view in expected if str(view) in sizes},  # one order, however run
     })
 
 
@@ -234,6 +297,7 @@ def _remove_outputs(out: Path, scan: str) -> None:
     if (folder / "gipuma_input").is_dir():  # written by fuse --gipuma-input from these results
         shutil.rmtree(folder / "gipuma_input")
     masks = sorted((folder / "mask").glob("*.png")) if (folder / "mask").is_dir() else []
+    _remove_journals(folder)
     for path in [*_view_files(folder), *masks, folder / "pair.txt", folder / MANIFEST, folder / FUSION_RECORD,
                  out / f"{scan}.ply", out / f"{scan}_cloud.png"]:
         path.unlink(missing_ok=True)
@@ -390,6 +454,10 @@ def fuse_output(
     (``{scan}/fusion.json``: the method and options); a rerun with the same settings keeps its PLY, one with other
     settings is refused unless ``overwrite``. ``{out}/.geomvs.lock`` keeps a second run out meanwhile.
 
+    Under ``torch.distributed`` (call it from every process) rank 0 holds the lock and checks every scan, and
+    each process fuses every ``world_size``-th scan to fuse (writing its PLY, picture, masks and record); every
+    process returns the whole result.
+
     Args:
         out_dir: the folder :func:`predict_dataset` wrote.
         method: ``"geometric"``, ``"dynamic"`` or ``"gipuma"`` (see :func:`fuse_scan`).
@@ -406,37 +474,55 @@ def fuse_output(
     if not scans:
         raise FileNotFoundError(f"{out}: expected scan folders with pair.txt (the output of predict), found none")
     settings = as_json({"method": method, **options})
-    written, empty, todo = [], [], []
-    with output_lock(out, "fuse"):
-        for scan in scans:  # every scan checked before any is fused
-            predictions = _finished_predictions(scan)
-            ply, record = out / f"{scan.name}.ply", read_record(scan / FUSION_RECORD)
-            if ply.exists():
-                same = record is not None and record.get("settings") == settings
-                if same and record.get("predictions") == predictions:
-                    log.info("%s: already fused with these settings, kept", ply)
-                    written.append(ply)
-                    continue
-                if not overwrite:
-                    what = "not fused from these depth maps by geomvs fuse"
-                    if record is not None and not same:
-                        what = f"fused with other settings ({'; '.join(differences(record['settings'], settings))})"
-                    raise ValueError(f"{ply}: {what}; pass --overwrite to replace it, or fuse another --out")
-            todo.append((scan, ply, predictions))
-        for scan, ply, predictions in todo:
-            cloud = fuse_scan(scan, method=method, progress=progress, **options)
-            if len(cloud.points) == 0:
-                for path in (ply, out / f"{scan.name}_cloud.png", scan / FUSION_RECORD):
-                    path.unlink(missing_ok=True)  # an earlier cloud of other settings must not pass for this one
-                empty.append(scan.name)
-                continue
-            write_ply(ply, cloud.points, cloud.colors)
-            _save_cloud_picture(out / f"{scan.name}_cloud.png", scan, cloud)
-            write_record(scan / FUSION_RECORD, {"command": "fuse", "geomvs": _version(), "settings": settings,
-                                                "predictions": predictions, "points": len(cloud.points)})
-            log.info("%s: %d points", ply, len(cloud.points))
-            written.append(ply)
-    return FuseResult(written, empty)
+    world, me = world_size(), rank()
+    with contextlib.ExitStack() as held:
+
+        def check() -> tuple[list[Path], list[tuple[Path, Path, dict | None]]]:
+            held.enter_context(output_lock(out, "fuse"))
+            kept, todo = [], []
+            for scan in scans:  # every scan checked before any is fused
+                predictions = _finished_predictions(scan)
+                ply, record = out / f"{scan.name}.ply", read_record(scan / FUSION_RECORD)
+                if ply.exists():
+                    same = record is not None and record.get("settings") == settings
+                    if same and record.get("predictions") == predictions:
+                        log.info("%s: already fused with these settings, kept", ply)
+                        kept.append(ply)
+                        continue
+                    if not overwrite:
+                        what = "not fused from these depth maps by geomvs fuse"
+                        if record is not None and not same:
+                            what = f"fused with other settings ({'; '.join(differences(record['settings'], settings))})"
+                        raise ValueError(f"{ply}: {what}; pass --overwrite to replace it, or fuse another --out")
+                todo.append((scan, ply, predictions))
+            return kept, todo
+
+        kept, todo = lead_decides(check)  # rank 0 holds the lock and checks; every process gets its verdict
+        fused = {}  # scan -> its PLY, or None where no pixel passed
+        for scan, ply, predictions in todo[me::world]:  # this process's share of the scans
+            fused[scan] = _fuse_one(scan, ply, predictions, method=method, settings=settings,
+                                    progress=progress if me == 0 else False, options=options)
+        for share in gather(fused):  # also a barrier: rank 0 holds the lock until every scan is fused
+            fused.update(share)
+    written = kept + [fused[scan] for scan, _, _ in todo if fused[scan] is not None]
+    return FuseResult(written, [scan.name for scan, _, _ in todo if fused[scan] is None])
+
+
+def _fuse_one(scan: Path, ply: Path, predictions: dict | None, *, method: str, settings: dict,
+              progress: bool | str, options: dict) -> Path | None:
+    """Fuse one checked scan into ``ply`` with its picture and record; None (and none of them) when empty."""
+    out = scan.parent
+    cloud = fuse_scan(scan, method=method, progress=progress, **options)
+    if len(cloud.points) == 0:
+        for path in (ply, out / f"{scan.name}_cloud.png", scan / FUSION_RECORD):
+            path.unlink(missing_ok=True)  # an earlier cloud of other settings must not pass for this one
+        return None
+    write_ply(ply, cloud.points, cloud.colors)
+    _save_cloud_picture(out / f"{scan.name}_cloud.png", scan, cloud)
+    write_record(scan / FUSION_RECORD, {"command": "fuse", "geomvs": _version(), "settings": settings,
+                                        "predictions": predictions, "points": len(cloud.points)})
+    log.info("%s: %d points", ply, len(cloud.points))
+    return ply
 
 
 _PICTURE_POINTS = 500_000
