@@ -237,8 +237,8 @@ def _header(path: Path) -> bytes:
 
 
 def read_ply_points(path: Path) -> np.ndarray:
-    """Xyz of a geomvs PLY (float x, y, z then uchar r, g, b, a)."""
-    rows = np.fromfile(path, offset=len(_header(path)), dtype=np.dtype([("p", "<f4", 3), ("c", "u1", 4)]))
+    """Xyz of a geomvs PLY (float x, y, z then uchar r, g, b)."""
+    rows = np.fromfile(path, offset=len(_header(path)), dtype=np.dtype([("p", "<f4", 3), ("c", "u1", 3)]))
     return rows["p"]
 
 

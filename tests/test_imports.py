@@ -25,7 +25,9 @@ def test_import_geomvs_loads_neither_models_nor_optional_packages():
 @pytest.mark.parametrize(
     ("blocked", "call", "extra"),
     [
-        ("trimesh", "from geomvs.io import write_ply; write_ply('x.ply', __import__('numpy').zeros((1, 3)))", "io"),
+        # write_ply is numpy alone; reading a PLY needs trimesh.
+        ("trimesh", "import tempfile; from geomvs.io import read_ply_points; "
+         "f = tempfile.NamedTemporaryFile(suffix='.ply'); read_ply_points(f.name)", "io"),
         ("scipy", "import numpy as np; from geomvs.metrics import fscore; fscore(np.ones((2, 3)), np.ones((2, 3)), "
          "threshold=1.0)", "eval"),
         ("imageio", "import geomvs.data", "io"),

@@ -6,8 +6,8 @@
   pixels (OpenCV convention: x right, y down, z forward), and a depth line of 2 to 4 numbers.
 - ``pair.txt`` view selection (:mod:`geomvs.io.pair`; MVSNet's score that produces it is an algorithm,
   :mod:`geomvs.view_selection`).
-- PLY point clouds (:mod:`geomvs.io.ply`): binary little-endian, written atomically; read back through
-  trimesh (``pip install geomvs[io]``), imported only when a PLY is read or written.
+- PLY point clouds (:mod:`geomvs.io.ply`): binary little-endian in the official fusion's layout, written by
+  numpy atomically; read back through trimesh (``pip install geomvs[io]``), imported only when a PLY is read.
 
 Readers return numpy arrays (float32 images, float64 cameras) and NamedTuples; writers accept
 numpy arrays or torch tensors and write atomically (temporary file in the same folder, then

@@ -1,9 +1,10 @@
-"""Binary PLY point clouds, written through trimesh and atomically, and read back.
+"""Binary PLY point clouds, written by numpy and atomically, and read back through trimesh.
 
-The file holds one ``vertex`` element: ``float x, y, z`` and, with colours, ``uchar red, green, blue,
-alpha`` (alpha 255; trimesh's layout, read by MeshLab, CloudCompare, Open3D and trimesh itself).
-It goes to a temporary file in the destination's folder first, then replaces the destination, so a
-reader never sees a half-written cloud.
+The file holds one ``vertex`` element: ``float x, y, z`` and, with colours, ``uchar red, green, blue``, binary
+little-endian, the header byte for byte the one the official MVSNet-family fusion scripts write through plyfile
+(MeshLab, CloudCompare, Open3D, plyfile and trimesh read it). The header and the packed records are built in one
+buffer and go to a temporary file in the destination's folder first, then replace the destination, so a reader
+never sees a half-written cloud and a cloud of millions of points is neither copied per point nor twice in memory.
 """
 
 from __future__ import annotations
@@ -19,6 +20,9 @@ from geomvs.io.atomic import atomic_write_bytes
 
 __all__ = ["read_ply_points", "read_ply_colors", "write_ply"]
 
+_POSITION = np.dtype([("xyz", "<f4", (3,))])
+_COLORED = np.dtype([("xyz", "<f4", (3,)), ("rgb", "u1", (3,))])
+
 
 def _as_numpy(name: str, array: np.ndarray | torch.Tensor) -> np.ndarray:
     if isinstance(array, torch.Tensor):
@@ -28,6 +32,13 @@ def _as_numpy(name: str, array: np.ndarray | torch.Tensor) -> np.ndarray:
     if array.ndim != 2 or array.shape[1] != 3:
         raise ValueError(f"{name}: expected shape (N, 3), got {array.shape}")
     return array
+
+
+def _header(count: int, *, colors: bool) -> bytes:
+    properties = ["float x", "float y", "float z"] + (["uchar red", "uchar green", "uchar blue"] if colors else [])
+    lines = ["ply", "format binary_little_endian 1.0", f"element vertex {count}"]
+    lines += [f"property {p}" for p in properties] + ["end_header", ""]
+    return "\n".join(lines).encode("ascii")
 
 
 def write_ply(
@@ -59,17 +70,15 @@ def write_ply(
             raise ValueError(f"colors: expected dtype uint8, got {rgb.dtype}")
         if len(rgb) != len(pts):
             raise ValueError(f"colors: expected {len(pts)} rows (one per point), got {len(rgb)}")
-    if len(pts) == 0:
-        # trimesh cannot build an empty PointCloud; the header alone is a valid empty file.
-        props = ["float x", "float y", "float z"]
-        if rgb is not None:
-            props += ["uchar red", "uchar green", "uchar blue", "uchar alpha"]
-        header = ["ply", "format binary_little_endian 1.0", "element vertex 0"]
-        data = "\n".join(header + [f"property {p}" for p in props] + ["end_header", ""]).encode("ascii")
-    else:
-        trimesh = require("trimesh", extra="io", purpose="writing PLY files")
-        data = trimesh.PointCloud(pts, colors=rgb).export(file_type="ply", encoding="binary")
-    atomic_write_bytes(path, data)
+    header = _header(len(pts), colors=rgb is not None)
+    record = _POSITION if rgb is None else _COLORED
+    data = np.empty(len(header) + len(pts) * record.itemsize, dtype=np.uint8)
+    data[: len(header)] = np.frombuffer(header, dtype=np.uint8)
+    body = data[len(header) :].view(record)
+    body["xyz"] = pts
+    if rgb is not None:
+        body["rgb"] = rgb
+    atomic_write_bytes(path, data.data)
 
 
 def read_ply_points(path: str | Path) -> np.ndarray:
