@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from geomvs._optional import progress_bar
-from geomvs.cameras import unproject
+from geomvs.cameras import projection_matrix
 from geomvs.checks import check_shapes
 from geomvs.consistency import FilteredDepth, dynamic_consistency, filter_depth
 from geomvs.io.ply import write_ply
@@ -129,10 +129,28 @@ def _as_view(view_id: int, view: FusionView, device: torch.device | str | None) 
 def _colors(image: torch.Tensor | None, index: torch.Tensor) -> np.ndarray:
     if image is None:
         return np.full((len(index), 3), 255, dtype=np.uint8)
-    picked = image.reshape(3, -1)[:, index].T
+    # Channel-planar (3, M) until the end: elementwise kernels over transposed (M, 3) views are several times slower.
+    picked = image.reshape(3, -1)[:, index]
     if picked.dtype != torch.uint8:
-        picked = (picked.clamp(0, 1) * 255).round().to(torch.uint8)
-    return picked.cpu().numpy()
+        picked = picked.clamp(0, 1).mul_(255).round_().to(torch.uint8)
+    return picked.T.cpu().numpy()
+
+
+def _lift(
+    index: torch.Tensor, depth: torch.Tensor, intrinsics: torch.Tensor, extrinsics: torch.Tensor, width: int
+) -> torch.Tensor:
+    """World points `(M, 3)` of the flat pixel indices `(M,)` at z-depths `(M,)`, along each pixel's ray.
+
+    One affine map world <- ``(u d, v d, d)`` over planar rows, composed and applied in float64 (MPS has none and
+    keeps the depth's dtype): each point is the exact lift rounded once to the caller's precision, and it costs a
+    fraction of :func:`geomvs.cameras.unproject`'s per-point homogeneous layout.
+    """
+    work = depth.dtype if depth.device.type == "mps" else torch.float64
+    world_from_pix = torch.linalg.inv(projection_matrix(intrinsics.to(work), extrinsics.to(work)))[:3]
+    v = torch.div(index, width, rounding_mode="floor")
+    z = depth.to(work)
+    rows = torch.stack(((index - v * width).to(work) * z, v.to(work) * z, z))
+    return torch.addmm(world_from_pix[:, 3:], world_from_pix[:, :3], rows).T
 
 
 def _fuse_one(
@@ -176,10 +194,7 @@ def _fuse_one(
     mask = geo & photo
     index = mask.reshape(-1).nonzero()[:, 0]
     if average == "depth":
-        v = torch.div(index, width, rounding_mode="floor")
-        pixels = torch.stack((index - v * width, v), dim=-1).to(dtype)
-        depth = result.depth.reshape(-1)[index]
-        points = unproject(pixels[None], depth[None], ref.intrinsics[None].to(dtype), ref.extrinsics[None].to(dtype))[0]
+        points = _lift(index, result.depth.reshape(-1)[index], ref.intrinsics, ref.extrinsics, width)
     else:
         points = result.points.reshape(-1, 3)[index]
     return FusedView(

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from geomvs.cameras import project
+from geomvs.cameras import project, unproject
 from geomvs.consistency import dynamic_consistency, filter_depth
 from geomvs.fusion import FusedCloud, FusedView, FusionView, fuse_depth_maps, fuse_views, iter_fused_views
 from geomvs.synthetic import Scene, Sphere, random_scene, render, ring_cameras
@@ -99,6 +99,37 @@ def test_depth_average_stays_on_the_pixel_ray_and_colours_match():
         np.testing.assert_allclose(pixels[0].numpy(), np.stack([cols, rows], -1), atol=2e-3)
         expected = np.round(images[f.view].numpy()[:, rows, cols].T * 255).astype(np.uint8)
         np.testing.assert_array_equal(f.colors, expected)
+
+
+def test_depth_average_points_are_the_exact_lift_of_the_averaged_depth():
+    depths, images, k, e = _room(4, 24, 32)
+    gen = torch.Generator().manual_seed(1)
+    noisy = (depths * (1 + 0.002 * torch.randn(depths.shape, generator=gen, dtype=torch.float64))).float()
+    k32, e32 = k.float(), e.float()
+    as_uint8 = (images * 255).round().to(torch.uint8)
+    pairs = [(1, [0, 2, 3]), (3, [2, 1])]
+    def load_view(i):
+        return FusionView(noisy[i], k32[i], e32[i], as_uint8[i])
+
+    fused = iter_fused_views(load_view, pairs, method="dynamic", min_views=2, progress=False)
+    for (ref, srcs), f in zip(pairs, fused, strict=True):
+        check = dynamic_consistency(
+            noisy[ref][None], noisy[srcs][None], k32[ref][None], e32[ref][None], k32[srcs][None], e32[srcs][None],
+            min_views=2,
+        )
+        rows, cols = np.nonzero(f.mask)
+        assert len(rows) > 100
+        # Naive reference: every kept pixel lifted in float64 through the inverse projection, rounded once.
+        depth = check.depth[0].double().numpy()[rows, cols]
+        projection = np.eye(4)
+        projection[:3] = k32[ref].double().numpy() @ e32[ref].double().numpy()[:3]
+        lifted = np.linalg.inv(projection) @ np.stack((cols * depth, rows * depth, depth, np.ones_like(depth)))
+        np.testing.assert_array_max_ulp(f.points, lifted[:3].T.astype(np.float32), maxulp=1)
+        # cameras.unproject in float32 agrees up to its own rounding.
+        pixels = torch.from_numpy(np.stack((cols, rows), -1)).float()
+        loose = unproject(pixels[None], check.depth[0][rows, cols][None], k32[ref][None], e32[ref][None])[0]
+        np.testing.assert_allclose(f.points, loose.numpy(), rtol=0, atol=1e-5 * np.abs(lifted).max())
+        np.testing.assert_array_equal(f.colors, as_uint8[ref].numpy()[:, rows, cols].T)
 
 
 def test_masks_follow_the_consistency_functions():
