@@ -4,15 +4,19 @@
     included, on the same inputs:
 
     * ``geomvs``: :func:`geomvs.fusion.fuse_depth_maps` (``method="dynamic"``) then
-      :func:`geomvs.fusion.write_ply`.
+      :func:`geomvs.fusion.write_ply`; its two phases (fusion, PLY) are timed apart too.
     * ``geomvs_1_thread``: the same with one intra-op thread (threads waiting on each other suffer most
       when other jobs share the cores).
     * ``numpy_official``: the official ``dynamic_fusion.py`` algorithm written here in numpy float32, one
       (reference, source) pair at a time, with ``scipy.ndimage.map_coordinates`` (order 1, zero border) in
       place of ``cv2.remap`` (OpenCV is no dependency), the official packing (one Python tuple per point
-      into structured arrays) and the same binary PLY layout. Its two phases are timed apart too. The
-      official script itself takes about 1.4 s for this job on the development machine (0.8 s checks,
-      0.65 s packing and PLY writing).
+      into structured arrays) and the same binary PLY layout. Its two phases are timed apart too.
+    * ``official_script``: the official script itself (``cv2.remap``, plyfile), which needs OpenCV and is not
+      run here: its figure for this job on the development machine, idle, is recorded beside the in-run
+      reference (``OFFICIAL_SCRIPT``), with the speed-up against it. Compare it only with an idle run.
+
+    Both clouds are checked: point counts, the 1st/99th percentile box, the PLY headers (the same layout
+    byte for byte but the count), and geomvs's file read back against its in-memory cloud.
 
 (b) ``streamed_49x512x640``: geometric and dynamic fusion of 49 views at 512x640, 10 source views each (the
     nearest camera centres), streamed from PFM files through :func:`geomvs.fusion.fuse_views` in a fresh
@@ -37,6 +41,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse  # noqa: E402
 import json  # noqa: E402
+import re  # noqa: E402
 import statistics  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
@@ -52,6 +57,12 @@ from scipy.ndimage import map_coordinates  # noqa: E402
 from geomvs.fusion import FusionView, fuse_depth_maps, fuse_views, write_ply  # noqa: E402
 from geomvs.io import read_pfm, write_pfm  # noqa: E402
 from geomvs.synthetic import random_scene, render, ring_cameras  # noqa: E402
+
+# The official dynamic_fusion.py on this job (10 views 256x320, 9 sources), timed on the development machine,
+# idle; OpenCV is no dependency, so it is a recorded figure, not an in-run measurement.
+OFFICIAL_SCRIPT = {"views": 10, "H": 256, "W": 320, "seconds": 1.4, "checks_s": 0.8, "packing_ply_s": 0.65}
+# The official PLY record: plyfile's PlyElement.describe of float32 x, y, z and uint8 red, green, blue.
+PLY_VERTEX = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
 
 
 def estimates(depths: torch.Tensor, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -177,8 +188,11 @@ def bench_dynamic(num_views: int, height: int, width: int, repeats: int, workdir
     np_args = (depths.numpy(), confidences.numpy(), images.numpy(), intrinsics.numpy(), extrinsics.numpy(), pairs)
     counts = {}
     phases: dict[str, list[float]] = {}
+    ours_phases: dict[str, list[float]] = {}
+    clouds = {}
 
-    def ours():
+    def ours(record: bool = True):
+        start = time.perf_counter()
         cloud = fuse_depth_maps(
             depths,
             confidences,
@@ -191,8 +205,13 @@ def bench_dynamic(num_views: int, height: int, width: int, repeats: int, workdir
             min_views=3,
             progress=False,
         )
+        fused = time.perf_counter()
         write_ply(workdir / "geomvs.io.ply", cloud.points, cloud.colors)
+        if record:
+            ours_phases.setdefault("fusion_s", []).append(fused - start)
+            ours_phases.setdefault("ply_s", []).append(time.perf_counter() - fused)
         counts["geomvs"] = counts["geomvs_1_thread"] = len(cloud.points)
+        clouds["geomvs"] = cloud
 
     def official():
         counts["numpy_official"] = numpy_official_dynamic(*np_args, workdir / "official.ply", phases=phases)
@@ -201,45 +220,55 @@ def bench_dynamic(num_views: int, height: int, width: int, repeats: int, workdir
         threads = torch.get_num_threads()
         torch.set_num_threads(1)
         try:
-            ours()
+            ours(record=False)
         finally:
             torch.set_num_threads(threads)
 
     timings = measure_interleaved(
         {"geomvs": ours, "geomvs_1_thread": ours_one_thread, "numpy_official": official}, repeats
     )
-    ours_points = np.asarray(read_ply_points(workdir / "geomvs.io.ply"))
-    theirs = np.fromfile(
-        workdir / "official.ply",
-        offset=len(_header(workdir / "official.ply")),
-        dtype=np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")]),
-    )
+    ours_header, ours_rows = read_ply(workdir / "geomvs.io.ply")
+    theirs_header, theirs_rows = read_ply(workdir / "official.ply")
+    ours_points, theirs_points = xyz(ours_rows), xyz(theirs_rows)
+    cloud = clouds["geomvs"]
+    rgb = np.stack([ours_rows["red"], ours_rows["green"], ours_rows["blue"]], 1)
+    same_job = (OFFICIAL_SCRIPT["views"], OFFICIAL_SCRIPT["H"], OFFICIAL_SCRIPT["W"]) == (num_views, height, width)
+    official = OFFICIAL_SCRIPT if same_job else None
     return {
         "config": {"views": num_views, "src_views": num_views - 1, "H": height, "W": width, "method": "dynamic"},
         "points": counts,
         "point_count_ratio": counts["geomvs"] / max(counts["numpy_official"], 1),
         "same_bounding_box_mm": float(
-            np.abs(
-                np.percentile(ours_points, [1, 99], axis=0)
-                - np.percentile(np.stack([theirs["x"], theirs["y"], theirs["z"]], 1), [1, 99], axis=0)
-            ).max()
+            np.abs(np.percentile(ours_points, [1, 99], axis=0) - np.percentile(theirs_points, [1, 99], axis=0)).max()
         ),
+        "ply_header_as_official": _uncounted(ours_header) == _uncounted(theirs_header),
+        "ply_read_back_equals_cloud": np.array_equal(ours_points, cloud.points) and np.array_equal(rgb, cloud.colors),
         "variants": timings,
-        "numpy_official_phases_median_s": {name: statistics.median(v) for name, v in phases.items()},
+        # The first entry of each phase is the warm-up call's.
+        "geomvs_phases_median_s": {name: statistics.median(v[1:]) for name, v in ours_phases.items()},
+        "numpy_official_phases_median_s": {name: statistics.median(v[1:]) for name, v in phases.items()},
         "speedup_median": timings["numpy_official"]["median_s"] / timings["geomvs"]["median_s"],
         "speedup_median_1_thread": timings["numpy_official"]["median_s"] / timings["geomvs_1_thread"]["median_s"],
+        "official_script": official,
+        "speedup_vs_official_script_figure": official and official["seconds"] / timings["geomvs"]["median_s"],
+        "speedup_vs_official_script_figure_1_thread": official
+        and official["seconds"] / timings["geomvs_1_thread"]["median_s"],
     }
 
 
-def _header(path: Path) -> bytes:
+def read_ply(path: Path) -> tuple[bytes, np.ndarray]:
+    """The header and the vertex records of a PLY in the official layout (:data:`PLY_VERTEX`)."""
     data = path.read_bytes()
-    return data[: data.index(b"end_header\n") + len(b"end_header\n")]
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    return data[:end], np.frombuffer(data, PLY_VERTEX, offset=end)
 
 
-def read_ply_points(path: Path) -> np.ndarray:
-    """Xyz of a geomvs PLY (float x, y, z then uchar r, g, b)."""
-    rows = np.fromfile(path, offset=len(_header(path)), dtype=np.dtype([("p", "<f4", 3), ("c", "u1", 3)]))
-    return rows["p"]
+def _uncounted(header: bytes) -> bytes:
+    return re.sub(rb"element vertex \d+\n", b"element vertex N\n", header)
+
+
+def xyz(rows: np.ndarray) -> np.ndarray:
+    return np.stack([rows["x"], rows["y"], rows["z"]], 1)
 
 
 def _memory_mb(field: str) -> float:
@@ -371,9 +400,25 @@ def main() -> None:
             f"{dynamic['points'][name]:>10d}"
         )
     print(
-        f"speed-up (median): {dynamic['speedup_median']:.1f}x, 1 thread {dynamic['speedup_median_1_thread']:.1f}x; "
-        "numpy_official phases (median s): "
-        + ", ".join(f"{k} {v:.3f}" for k, v in dynamic["numpy_official_phases_median_s"].items())
+        f"speed-up (median) vs numpy_official: {dynamic['speedup_median']:.1f}x, "
+        f"1 thread {dynamic['speedup_median_1_thread']:.1f}x"
+    )
+    if dynamic["official_script"]:
+        print(
+            f"speed-up vs the official script's own figure ({dynamic['official_script']['seconds']} s, idle machine, "
+            "not this run): "
+            f"{dynamic['speedup_vs_official_script_figure']:.1f}x, "
+            f"1 thread {dynamic['speedup_vs_official_script_figure_1_thread']:.1f}x"
+        )
+    for name in ("geomvs", "numpy_official"):
+        print(
+            f"{name} phases (median s): "
+            + ", ".join(f"{k} {v:.3f}" for k, v in dynamic[f"{name}_phases_median_s"].items())
+        )
+    print(
+        f"points {dynamic['point_count_ratio']:.5f} of the reference's, 1-99 % box within "
+        f"{dynamic['same_bounding_box_mm']:.3f}; PLY header as the official: {dynamic['ply_header_as_official']}, "
+        f"read back equals the cloud: {dynamic['ply_read_back_equals_cloud']}"
     )
     cfg = streamed["config"]
     print(
