@@ -1,10 +1,12 @@
 """Binary PLY point clouds, written by numpy and atomically, and read back through trimesh.
 
 The file holds one ``vertex`` element: ``float x, y, z`` and, with colours, ``uchar red, green, blue``, binary
-little-endian, the header byte for byte the one the official MVSNet-family fusion scripts write through plyfile
-(MeshLab, CloudCompare, Open3D, plyfile and trimesh read it). The header and the packed records are built in one
-buffer and go to a temporary file in the destination's folder first, then replace the destination, so a reader
-never sees a half-written cloud and a cloud of millions of points is neither copied per point nor twice in memory.
+little-endian and no comments: the layout the official MVSNet-family fusion scripts write through plyfile
+(``PlyElement.describe`` of float32 x, y, z and uint8 red, green, blue), which MeshLab, CloudCompare, Open3D,
+plyfile and trimesh read. The header and the packed records are built in one buffer and go to a temporary file in
+the destination's folder first, then replace the destination, so a reader never sees a half-written cloud; a
+cloud of millions of points is packed in a few vectorised copies, with no per-point Python work and no second copy
+of the file's bytes.
 """
 
 from __future__ import annotations
