@@ -22,8 +22,10 @@ from geomvs.io.atomic import atomic_write_bytes
 
 __all__ = ["read_ply_points", "read_ply_colors", "write_ply"]
 
-_POSITION = np.dtype([("xyz", "<f4", (3,))])
-_COLORED = np.dtype([("xyz", "<f4", (3,)), ("rgb", "u1", (3,))])
+# A vertex record as opaque bytes: 12 of position, 3 of colour. Whole opaque items copy several times faster
+# than float fields at the records' unaligned 15-byte stride.
+_POSITION = np.dtype([("xyz", "V12")])
+_COLORED = np.dtype([("xyz", "V12"), ("rgb", "V3")])
 
 
 def _as_numpy(name: str, array: np.ndarray | torch.Tensor) -> np.ndarray:
@@ -62,7 +64,7 @@ def write_ply(
     pts = _as_numpy("points", points)
     if not np.issubdtype(pts.dtype, np.floating) and not np.issubdtype(pts.dtype, np.integer):
         raise ValueError(f"points: expected a real-valued array, got dtype {pts.dtype}")
-    pts = pts.astype(np.float32, copy=False)
+    pts = np.ascontiguousarray(pts, dtype="<f4")
     if not np.isfinite(pts).all():
         raise ValueError(f"points: expected finite values, found {int((~np.isfinite(pts)).sum())} non-finite entries")
     rgb = None
@@ -77,9 +79,9 @@ def write_ply(
     data = np.empty(len(header) + len(pts) * record.itemsize, dtype=np.uint8)
     data[: len(header)] = np.frombuffer(header, dtype=np.uint8)
     body = data[len(header) :].view(record)
-    body["xyz"] = pts
+    body["xyz"] = pts.view("V12")[:, 0]
     if rgb is not None:
-        body["rgb"] = rgb
+        body["rgb"] = np.ascontiguousarray(rgb).view("V3")[:, 0]
     atomic_write_bytes(path, data.data)
 
 
