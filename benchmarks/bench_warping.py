@@ -1,14 +1,21 @@
-"""Plane-sweep warping with per-pixel hypotheses: geomvs.warp_features against three references.
+"""Plane-sweep warping with per-pixel hypotheses: geomvs.warp_features against the official homo_warping.
 
 Compared in the same run, on the same inputs:
 
-* ``geomvs``: :func:`geomvs.warp_features`.
-* ``mvsnet_style``: the straightforward formulation written below: the full homogeneous grid
+* ``geomvs``: :func:`geomvs.warp_features` (which also returns the validity mask).
+* ``official``: the reference that counts, TransMVSNet's (and CasMVSNet's) ``homo_warping`` written below
+  as the official code has it: ``proj = src_proj @ inv(ref_proj)``, the pixel rays ``(u, v, 1)`` rotated
+  once, repeated over the hypotheses and scaled by each depth, translated, divided by z, normalised with
+  ``(W - 1) / 2``, ``(H - 1) / 2``, stacked, and one ``grid_sample`` over ``D x H`` rows.
+* ``mvsnet_style``: an extra row, the straightforward formulation written below: the full homogeneous grid
   ``(u d, v d, d, 1)`` is materialised (meshgrid, repeat over depth), multiplied by the 4x4 pixel transform,
   points behind the camera are pushed out with boolean-mask writes, then divide, normalise, stack and
   ``grid_sample``.
 * ``kornia_depthwarper``: ``kornia.geometry.depth.DepthWarper``, one call per hypothesis (it takes one depth
   map per call); its "src" frame is our reference, its "dst" image is our source.
+* ``geomvs_grid`` and ``official_grid_sample``: the two halves, to say where the time goes:
+  :func:`geomvs.sampling_grid` alone (grid and mask), and the official ``grid_sample`` call alone on a grid
+  computed beforehand (the gather: bilinear reads of the source features, written as the output).
 * ``floor``: the memory-bandwidth floor: bytes the warp must write (its output) and read (features and
   depths) divided by the copy bandwidth measured in this run (``dst.copy_(src)`` between preallocated
   buffers the size of the output, counting read + write bytes). A second floor uses ``src.clone()``, which
@@ -75,6 +82,51 @@ def per_pixel_hypotheses(batch: int, num_depths: int, height: int, width: int) -
     return geomvs.cascade_hypotheses(surface.expand(batch, height, width), num_depths, 2.65)
 
 
+def official_homo_warping(
+    src_fea: torch.Tensor, src_proj: torch.Tensor, ref_proj: torch.Tensor, depth_values: torch.Tensor
+) -> torch.Tensor:
+    """TransMVSNet's ``homo_warping`` (CasMVSNet's), as the official code has it. Returns `(B, C, D, H, W)`.
+
+    ``src_proj`` and ``ref_proj`` are `(B, 4, 4)` ``K [R | t]`` matrices, ``depth_values`` `(B, D, H, W)`.
+    """
+    batch, channels = src_fea.shape[0], src_fea.shape[1]
+    num_depth = depth_values.shape[1]
+    height, width = src_fea.shape[2], src_fea.shape[3]
+    with torch.no_grad():
+        proj = torch.matmul(src_proj, torch.inverse(ref_proj))
+        rot = proj[:, :3, :3]  # [B,3,3]
+        trans = proj[:, :3, 3:4]  # [B,3,1]
+        y, x = torch.meshgrid(
+            [
+                torch.arange(0, height, dtype=torch.float32, device=src_fea.device),
+                torch.arange(0, width, dtype=torch.float32, device=src_fea.device),
+            ],
+            indexing="ij",
+        )
+        y, x = y.contiguous(), x.contiguous()
+        y, x = y.view(height * width), x.view(height * width)
+        xyz = torch.stack((x, y, torch.ones_like(x)))  # [3, H*W]
+        xyz = torch.unsqueeze(xyz, 0).repeat(batch, 1, 1)  # [B, 3, H*W]
+        rot_xyz = torch.matmul(rot, xyz)  # [B, 3, H*W]
+        rot_depth_xyz = rot_xyz.unsqueeze(2).repeat(1, 1, num_depth, 1) * depth_values.view(
+            batch, 1, num_depth, -1
+        )  # [B, 3, Ndepth, H*W]
+        proj_xyz = rot_depth_xyz + trans.view(batch, 3, 1, 1)  # [B, 3, Ndepth, H*W]
+        proj_xy = proj_xyz[:, :2, :, :] / proj_xyz[:, 2:3, :, :]  # [B, 2, Ndepth, H*W]
+        proj_x_normalized = proj_xy[:, 0, :, :] / ((width - 1) / 2) - 1
+        proj_y_normalized = proj_xy[:, 1, :, :] / ((height - 1) / 2) - 1
+        proj_xy = torch.stack((proj_x_normalized, proj_y_normalized), dim=3)  # [B, Ndepth, H*W, 2]
+        grid = proj_xy
+    warped_src_fea = F.grid_sample(
+        src_fea,
+        grid.view(batch, num_depth * height, width, 2),
+        mode="bilinear",
+        padding_mode="zeros",
+        align_corners=True,
+    )
+    return warped_src_fea.view(batch, channels, num_depth, height, width)
+
+
 def mvsnet_style_warp(
     src_features: torch.Tensor, depths: torch.Tensor, src_pix_from_ref_pix: torch.Tensor
 ) -> torch.Tensor:
@@ -119,8 +171,11 @@ def run_config(config: dict, repeats: int, threads: int) -> dict:
     torch.manual_seed(0)
     cameras = rig(batch, height, width)
     transform = cameras.pixel_transforms()[:, 1]
+    ref_proj, src_proj = cameras.projection_matrices().unbind(1)
     src_features = torch.rand(batch, channels, height, width)
     depths = per_pixel_hypotheses(batch, num_depths, height, width)
+    grid, _ = geomvs.sampling_grid(depths, transform, height, width)
+    grid = grid.contiguous()
     out_bytes = batch * channels * num_depths * height * width * src_features.element_size()
     in_bytes = src_features.numel() * src_features.element_size() + depths.numel() * depths.element_size()
     # The copy that sets the floor moves a buffer as large as the warp's output.
@@ -129,11 +184,17 @@ def run_config(config: dict, repeats: int, threads: int) -> dict:
 
     with torch.no_grad():
         ours = geomvs.warp_features(src_features, depths, transform)
+        official = official_homo_warping(src_features, src_proj, ref_proj, depths)
         reference = mvsnet_style_warp(src_features, depths, transform)
         theirs = kornia_warp(src_features, depths, cameras)
         variants = measure_interleaved(
             {
                 "geomvs": lambda: geomvs.warp_features(src_features, depths, transform),
+                "official": lambda: official_homo_warping(src_features, src_proj, ref_proj, depths),
+                "geomvs_grid": lambda: geomvs.sampling_grid(depths, transform, height, width),
+                "official_grid_sample": lambda: F.grid_sample(
+                    src_features, grid, mode="bilinear", padding_mode="zeros", align_corners=True
+                ),
                 "mvsnet_style": lambda: mvsnet_style_warp(src_features, depths, transform),
                 "kornia_depthwarper": lambda: kornia_warp(src_features, depths, cameras),
                 "copy_": lambda: copy_dst.copy_(copy_src),
@@ -156,6 +217,7 @@ def run_config(config: dict, repeats: int, threads: int) -> dict:
         "config": config,
         "valid_fraction": float(ours.valid.float().mean()),
         "max_abs_diff": {
+            "official": float((ours.features - official).abs().max()),
             "mvsnet_style": float((ours.features - reference).abs().max()),
             "kornia_depthwarper": float((ours.features - theirs).abs().max()),
         },
@@ -165,6 +227,9 @@ def run_config(config: dict, repeats: int, threads: int) -> dict:
         "floor_s": floor_s,
         "floor_clone_s": floor_clone_s,
         "ratios": {
+            "official_over_geomvs": variants["official"]["median_s"] / ours_s,
+            "official_grid_sample_over_floor": variants["official_grid_sample"]["median_s"] / floor_s,
+            "geomvs_grid_share": variants["geomvs_grid"]["median_s"] / ours_s,
             "mvsnet_style_over_geomvs": variants["mvsnet_style"]["median_s"] / ours_s,
             "kornia_over_geomvs": variants["kornia_depthwarper"]["median_s"] / ours_s,
             "geomvs_over_floor": ours_s / floor_s,

@@ -2,6 +2,7 @@ import math
 
 import pytest
 import torch
+import torch.nn.functional as F
 from torch.autograd import gradcheck
 
 from geomvs.cameras import MultiViewCameras, pixel_transform
@@ -447,3 +448,36 @@ def test_warp_views_under_autocast(dtu_cameras, autocast, reduced_features):
     assert warped.features.dtype == features.dtype
     assert torch.equal(warped.features, reference.features.to(features.dtype))
     assert torch.equal(warped.valid, reference.valid) and reference.valid.float().mean() > 0.5
+
+
+# ------------------------------------------------------------------------------- CPU threads, grid layout
+
+
+@pytest.mark.parametrize("batch,channels", [(1, 12), (2, 12), (1, 3), (1, 8)])
+def test_warp_is_the_same_on_any_number_of_threads(rig, rng, batch, channels):
+    # on CPU the channels are split into as many groups as threads (per batch element) allow, each group one
+    # grid_sample batch entry: every thread count must give the same bits, in the (B, C, D, H, W) order
+    features, depths, transform = _random_case(
+        rig, rng, batch=batch, num_depths=3, height=6, width=7, src_size=(8, 9), channels=channels
+    )
+    features, depths, transform = features.float(), depths.float(), transform.float()
+    threads = torch.get_num_threads()
+    try:
+        results = []
+        for count in (1, 2, 3, 4, 12):
+            torch.set_num_threads(count)
+            results.append(warp_features(features, depths, transform))
+    finally:
+        torch.set_num_threads(threads)
+    for warped in results[1:]:
+        assert torch.equal(warped.features, results[0].features) and torch.equal(warped.valid, results[0].valid)
+    expected, _ = _naive(features.double(), depths.double(), transform.double())
+    torch.testing.assert_close(results[0].features.double(), expected, atol=1e-5, rtol=1e-5)
+
+
+def test_sampling_grid_is_read_like_its_contiguous_copy(rig, rng):
+    features, depths, transform = _random_case(rig, rng, num_depths=4, channels=5)
+    grid, _ = sampling_grid(depths, transform, 6, 7)
+    assert grid[1, ..., 0].is_contiguous() and grid[1, ..., 1].is_contiguous()  # x and y planes
+    kwargs = {"mode": "bilinear", "padding_mode": "zeros", "align_corners": True}
+    assert torch.equal(F.grid_sample(features, grid, **kwargs), F.grid_sample(features, grid.contiguous(), **kwargs))
