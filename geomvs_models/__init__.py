@@ -2,7 +2,8 @@
 
 Every part is its own module and usable alone: ``deform_conv`` (DCNv2 in PyTorch), ``feature_net``
 (FPN + ARF), ``attention`` / ``fmt`` (linear attention, the Feature Matching Transformer and its
-pathway), ``cost_regularization`` (CostRegNet, the per-pixel view-weight net), ``losses`` (focal
+pathway), ``cost_regularization`` (CostRegNet, the per-pixel view-weight net), ``slab_conv`` (3D
+convolutions over slabs of the volume: bounded CPU memory, the same output), ``losses`` (focal
 loss), ``checkpoint`` (the official state_dict layout), ``transmvsnet`` (the model), ``training`` (the
 train loop, checkpoint files read and written atomically, exact resume), ``inference`` (the
 ``geomvs predict`` estimator), ``plugin`` (what this package adds to the ``geomvs`` command: the
@@ -20,6 +21,7 @@ from geomvs_models.deform_conv import DeformConv2d, modulated_deform_conv2d
 from geomvs_models.feature_net import FeatureNet, FeaturePyramid
 from geomvs_models.fmt import FMT, FMTFeatures, FMTWithPathway
 from geomvs_models.losses import focal_loss, transmvsnet_loss
+from geomvs_models.slab_conv import conv3d_slabs, conv_transpose3d_slabs
 from geomvs_models.training import TrainConfig, TrainResult, load_checkpoint, train
 from geomvs_models.transmvsnet import (
     StageOutput,
@@ -37,6 +39,8 @@ __all__ = [
     "softmax_attention",
     "CostRegNet",
     "PixelwiseNet",
+    "conv3d_slabs",
+    "conv_transpose3d_slabs",
     "DeformConv2d",
     "modulated_deform_conv2d",
     "FeatureNet",

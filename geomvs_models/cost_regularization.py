@@ -1,12 +1,16 @@
 """3D regularisation of the cost volume: CasMVSNet's U-Net ``CostRegNet`` and the per-pixel view-weight net.
 
-Parameter names follow the official TransMVSNet release so its checkpoints load with ``strict=True``.
+Parameter names follow the official TransMVSNet release so its checkpoints load with ``strict=True``. The
+convolutions are computed over slabs of the volume where PyTorch's CPU kernels would unfold it whole (see
+:mod:`geomvs_models.slab_conv`): the same output, a fraction of the memory.
 """
 
 from __future__ import annotations
 
 import torch
 from torch import nn
+
+from geomvs_models.slab_conv import SlabConv3d, SlabConvTranspose3d
 
 __all__ = ["ConvBnReLU3d", "DeconvBnReLU3d", "CostRegNet", "PixelwiseNet"]
 
@@ -16,7 +20,7 @@ class ConvBnReLU3d(nn.Module):
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3, stride: int = 1, padding: int = 1):
         super().__init__()
-        self.conv = nn.Conv3d(in_channels, out_channels, kernel_size, stride=stride, padding=padding, bias=False)
+        self.conv = SlabConv3d(in_channels, out_channels, kernel_size, stride=stride, padding=padding, bias=False)
         self.bn = nn.BatchNorm3d(out_channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -30,7 +34,7 @@ class DeconvBnReLU3d(nn.Module):
 
     def __init__(self, in_channels: int, out_channels: int):
         super().__init__()
-        self.conv = nn.ConvTranspose3d(
+        self.conv = SlabConvTranspose3d(
             in_channels, out_channels, 3, stride=2, padding=1, output_padding=1, bias=False
         )
         self.bn = nn.BatchNorm3d(out_channels)
@@ -65,7 +69,7 @@ class CostRegNet(nn.Module):
         self.conv7 = DeconvBnReLU3d(8 * c, 4 * c)
         self.conv9 = DeconvBnReLU3d(4 * c, 2 * c)
         self.conv11 = DeconvBnReLU3d(2 * c, c)
-        self.prob = nn.Conv3d(c, 1, 3, stride=1, padding=1, bias=False)
+        self.prob = SlabConv3d(c, 1, 3, stride=1, padding=1, bias=False)
 
     def forward(self, volume: torch.Tensor) -> torch.Tensor:
         """Logits `(B, 1, D, H, W)` for a volume `(B, in_channels, D, H, W)`."""

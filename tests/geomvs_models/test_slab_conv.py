@@ -1,0 +1,178 @@
+"""conv3d_slabs / conv_transpose3d_slabs: convolutions over slabs of output depth and rows, against F.conv3d."""
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torch.autograd import gradcheck
+
+from geomvs_models.slab_conv import SlabConv3d, SlabConvTranspose3d, conv3d_slabs, conv_transpose3d_slabs
+
+
+def _column_bytes_of_rows(rows, batch, in_channels, width, kernel=3, itemsize=4):
+    return rows * batch * in_channels * kernel**3 * width * itemsize
+
+
+@pytest.mark.parametrize(
+    "batch,in_channels,out_channels,size,stride,padding,rows,dtype",
+    [
+        (1, 8, 1, (8, 20, 24), 1, 1, 3, torch.float32),  # each depth's 20 rows in slabs of 3 (the last of 2)
+        (1, 8, 1, (8, 20, 24), 1, 1, 45, torch.float32),  # room for two depths and a part: slabs of 2 depths
+        (1, 8, 1, (8, 20, 24), 1, 1, 7, torch.float32),  # 20 rows = 7 + 7 + 6
+        (1, 3, 4, (5, 17, 40), 2, 1, 4, torch.float32),  # stride 2, odd sizes
+        # a batch (float32 batches run on oneDNN, float64 ones on the unfolding kernel, where MKL may split
+        # the products of a slab differently from the whole's: equal to the last bits only)
+        (2, 3, 4, (5, 17, 40), 2, 1, 4, torch.float64),
+        (1, 4, 2, (6, 12, 34), 1, 0, 3, torch.float32),  # no padding
+        (1, 1, 8, (4, 16, 16), 1, 1, 5, torch.float32),
+    ],
+)
+@pytest.mark.parametrize("bias", [False, True])
+def test_equals_conv3d(
+    conv_calls, batch, in_channels, out_channels, size, stride, padding, rows, dtype, bias
+):
+    # Slabs of 64 columns or more: narrower ones (a dozen) may take another BLAS kernel, which rounds differently.
+    gen = torch.Generator().manual_seed(0)
+    volume = torch.randn(batch, in_channels, *size, generator=gen, dtype=dtype)
+    weight = torch.randn(out_channels, in_channels, 3, 3, 3, generator=gen, dtype=dtype)
+    b = torch.randn(out_channels, generator=gen, dtype=dtype) if bias else None
+    expected = F.conv3d(volume, weight, b, stride, padding)
+    out_width = expected.shape[-1]
+    calls = conv_calls("conv3d")
+    got = conv3d_slabs(
+        volume, weight, b, stride=stride, padding=padding,
+        max_column_bytes=_column_bytes_of_rows(rows, batch, in_channels, out_width, itemsize=volume.element_size()),
+    )
+    assert got.shape == expected.shape
+    if dtype == torch.float32:
+        assert torch.equal(got, expected)
+    else:
+        torch.testing.assert_close(got, expected, rtol=1e-13, atol=1e-13)
+    # it was cut: one call per slab, each reading at most the rows it was given (plus the halo)
+    out_depth, out_height = expected.shape[2:4]
+    slabs_per_depth = -(-out_height // rows) if rows < out_height else 1
+    depths_per_slab = max(1, rows // out_height)
+    assert len(calls) == -(-out_depth // depths_per_slab) * slabs_per_depth > 1
+
+
+def test_a_small_enough_convolution_is_one_call(conv_calls):
+    volume, weight = torch.rand(1, 2, 4, 6, 8), torch.rand(3, 2, 3, 3, 3)
+    calls = conv_calls("conv3d")
+    out = conv3d_slabs(volume, weight, padding=1)
+    assert len(calls) == 1 and torch.equal(out, F.conv3d(volume, weight, padding=1))
+
+
+def test_onednn_convolutions_are_not_cut(conv_calls):
+    # batch x channels x depth x height above PyTorch's threshold (20480): oneDNN, whose workspace is small
+    volume, weight = torch.rand(1, 8, 32, 96, 8), torch.rand(1, 8, 3, 3, 3)
+    if torch.backends.mkldnn.is_available():
+        calls = conv_calls("conv3d")
+        out = conv3d_slabs(volume, weight, padding=1, max_column_bytes=1)
+        assert len(calls) == 1
+        assert torch.equal(out, F.conv3d(volume, weight, padding=1))
+
+
+def test_backward_matches_conv3d():
+    gen = torch.Generator().manual_seed(1)
+    volume = torch.randn(2, 3, 5, 9, 7, generator=gen, dtype=torch.float64)
+    weight = torch.randn(4, 3, 3, 3, 3, generator=gen, dtype=torch.float64)
+    bias = torch.randn(4, generator=gen, dtype=torch.float64)
+    upstream = torch.randn(2, 4, 5, 9, 7, generator=gen, dtype=torch.float64)
+    columns = _column_bytes_of_rows(4, 2, 3, 7, itemsize=8)  # slabs of 4 rows
+    grads = []
+    for fn in (
+        lambda v, w, b: F.conv3d(v, w, b, 1, 1),
+        lambda v, w, b: conv3d_slabs(v, w, b, padding=1, max_column_bytes=columns),
+    ):
+        inputs = [t.clone().requires_grad_() for t in (volume, weight, bias)]
+        (fn(*inputs) * upstream).sum().backward()
+        grads.append([t.grad for t in inputs])
+    for ours, theirs in zip(grads[1], grads[0], strict=True):
+        torch.testing.assert_close(ours, theirs, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("stride", [1, 2])
+def test_gradcheck(stride):
+    gen = torch.Generator().manual_seed(2)
+    volume = torch.randn(1, 2, 4, 5, 3, generator=gen, dtype=torch.float64, requires_grad=True)
+    weight = torch.randn(2, 2, 3, 3, 3, generator=gen, dtype=torch.float64, requires_grad=True)
+    bias = torch.randn(2, generator=gen, dtype=torch.float64, requires_grad=True)
+    columns = _column_bytes_of_rows(1, 1, 2, 3, itemsize=8)  # one output row per slab
+    assert gradcheck(lambda v, w, b: conv3d_slabs(v, w, b, stride=stride, padding=1, max_column_bytes=columns),
+                     (volume, weight, bias))
+
+
+def test_slab_conv3d_is_a_conv3d():
+    conv = SlabConv3d(8, 1, 3, padding=1, bias=False)
+    plain = nn.Conv3d(8, 1, 3, padding=1, bias=False)
+    plain.load_state_dict(conv.state_dict(), strict=True)
+    volume = torch.rand(1, 8, 8, 64, 80)
+    with torch.no_grad():
+        assert torch.equal(conv(volume), plain(volume))
+    with pytest.raises(ValueError, match="SlabConv3d: expected padding_mode='zeros'"):
+        SlabConv3d(2, 2, 3, padding=1, padding_mode="reflect")
+    with pytest.raises(ValueError, match="groups 1"):
+        SlabConv3d(2, 2, 3, groups=2)
+
+
+# ------------------------------------------------------------------------------------- transposed
+
+
+@pytest.mark.parametrize(
+    "in_channels,out_channels,size,stride,padding,output_padding,rows",
+    [
+        (16, 8, (4, 12, 40), 2, 1, 1, 1),  # CostRegNet's: one output row per slab
+        (16, 8, (4, 12, 40), 2, 1, 1, 5),  # odd rows: slabs start on either parity
+        (16, 8, (4, 12, 40), 2, 1, 1, 30),  # several output depths per slab
+        (4, 3, (3, 7, 30), 1, 1, 0, 2),  # stride 1
+        (4, 3, (3, 7, 30), 2, 0, 1, 3),  # no padding
+    ],
+)
+def test_transposed_equals_conv_transpose3d_bit_for_bit(
+    conv_calls, in_channels, out_channels, size, stride, padding, output_padding, rows
+):
+    gen = torch.Generator().manual_seed(3)
+    volume = torch.randn(1, in_channels, *size, generator=gen)
+    weight = torch.randn(in_channels, out_channels, 3, 3, 3, generator=gen)
+    expected = F.conv_transpose3d(volume, weight, None, stride, padding, output_padding)
+    calls = conv_calls("conv_transpose3d")
+    got = conv_transpose3d_slabs(
+        volume, weight, stride=stride, padding=padding, output_padding=output_padding,
+        max_column_bytes=rows * out_channels * 27 * size[2] * 4,
+    )
+    assert got.shape == expected.shape
+    assert torch.equal(got, expected)
+    assert len(calls) > 1
+
+
+def test_transposed_small_enough_is_one_call(conv_calls):
+    volume, weight = torch.rand(1, 4, 2, 3, 4), torch.rand(4, 2, 3, 3, 3)
+    calls = conv_calls("conv_transpose3d")
+    out = conv_transpose3d_slabs(volume, weight, stride=2, padding=1, output_padding=1)
+    assert len(calls) == 1 and torch.equal(out, F.conv_transpose3d(volume, weight, None, 2, 1, 1))
+
+
+@pytest.mark.parametrize("stride,padding,output_padding", [(2, 1, 1), (1, 1, 0), (2, 0, 0)])
+def test_transposed_gradcheck(stride, padding, output_padding):
+    gen = torch.Generator().manual_seed(4)
+    volume = torch.randn(1, 3, 3, 4, 3, generator=gen, dtype=torch.float64, requires_grad=True)
+    weight = torch.randn(3, 2, 3, 3, 3, generator=gen, dtype=torch.float64, requires_grad=True)
+    assert gradcheck(
+        lambda v, w: conv_transpose3d_slabs(
+            v, w, stride=stride, padding=padding, output_padding=output_padding, max_column_bytes=1
+        ),
+        (volume, weight),
+    )
+
+
+def test_slab_conv_transpose3d_is_a_conv_transpose3d():
+    conv = SlabConvTranspose3d(16, 8, 3, stride=2, padding=1, output_padding=1, bias=False)
+    plain = nn.ConvTranspose3d(16, 8, 3, stride=2, padding=1, output_padding=1, bias=False)
+    plain.load_state_dict(conv.state_dict(), strict=True)
+    volume = torch.rand(1, 16, 4, 64, 80)
+    with torch.no_grad():
+        assert torch.equal(conv(volume), plain(volume))
+    with pytest.raises(ValueError, match="SlabConvTranspose3d: expected bias=False"):
+        SlabConvTranspose3d(2, 2, 3)
+    with pytest.raises(ValueError, match="SlabConvTranspose3d: expected padding_mode='zeros', dilation 1"):
+        SlabConvTranspose3d(2, 2, 3, dilation=2, bias=False)
