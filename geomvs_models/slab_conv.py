@@ -1,16 +1,16 @@
 """3D convolutions computed over slabs of the output, so that PyTorch's unfolding CPU kernels stay small.
 
 For small volumes PyTorch runs ``conv3d`` and ``conv_transpose3d`` on CPU on its own kernels
-(``slow_conv3d``, ``slow_conv_transpose3d``; oneDNN is chosen instead when batch x channels x depth x height
-is above 20480, or for a batch), which unfold the volume into a column buffer of ``channels x 27`` values per
-voxel: for CostRegNet at 256x320 566 MB for the 8 -> 1 probability conv, and 283 MB for the last transposed
-conv at 512x640, most of the forward's peak. :func:`conv3d_slabs` and :func:`conv_transpose3d_slabs` compute
-such a convolution over slabs of output depth (or of rows within a depth), each from the input slab and halo
-it reads, so the buffer is one slab's. Every output value is computed from the same columns by the same
-matrix product and summed in the same order, so the output is the same: in float32 bit for bit (measured with
-MKL, for slabs of 18 columns and more; the default budget gives thousands), in float64 to the last bits (MKL
-splits a slab's product differently from the whole's). Both are differentiable, the gradient being the sum
-over the slabs (the convolution's up to that sum's order).
+(``slow_conv3d``, ``slow_conv_transpose3d``; oneDNN takes over for a float32 batch, or for a conv3d whose
+batch x channels x depth x height is above 20480), which unfold the volume into a column buffer of
+``channels x 27`` values per voxel: for CostRegNet 566 MB for the 8 -> 1 probability conv at 256x320 and
+283 MB for the last transposed conv at 512x640, most of the forward's peak. :func:`conv3d_slabs` and
+:func:`conv_transpose3d_slabs` compute such a convolution over slabs of output depth (or of rows within a
+depth), each from the input slab and halo it reads, so the buffer is one slab's. Every output value is
+computed from the same columns by the same matrix product and summed in the same order, so the output is the
+same: in float32 bit for bit (measured with MKL, for slabs of 18 columns and more; the default budget gives
+thousands), in float64 to the last bits (MKL splits a slab's product differently from the whole's). Both are
+differentiable, the gradient being the sum over the slabs (the convolution's up to that sum's order).
 """
 
 from __future__ import annotations
