@@ -374,6 +374,8 @@ def modulated_deform_conv2d(
         if fused is not None:
             return fused(input, offset, weight, bias, stride=stride, padding=padding, dilation=dilation, mask=mask)
     layout = _Layout(stride, padding, dilation, (kh, kw), (out_h, out_w), chunk_rows)
+    # The kernels index flat memory: any strides in (a permuted or channels-last tensor), contiguous ones out.
+    input, offset, mask, weight = input.contiguous(), offset.contiguous(), mask.contiguous(), weight.contiguous()
     return _ModulatedDeformConv2d.apply(input, offset, mask, weight, bias, layout)
 
 

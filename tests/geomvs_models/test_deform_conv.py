@@ -162,6 +162,16 @@ def test_non_contiguous_inputs():
     torch.testing.assert_close(out, ref)
 
 
+def test_module_takes_images_of_any_strides():
+    """A permuted input (numpy's HWC images transposed, as the official loaders give them) once failed in a view."""
+    torch.manual_seed(0)
+    layer = DeformConv2d(8, 4)
+    torch.nn.init.normal_(layer.conv_offset_mask.weight, std=0.1)
+    x = torch.randn(2, 12, 14, 8).permute(0, 3, 1, 2)
+    # conv_offset_mask may take another conv2d kernel for other strides: equal up to rounding.
+    torch.testing.assert_close(layer(x), layer(x.contiguous()))
+
+
 @pytest.mark.parametrize("chunk_rows", [1, 2, 1000])
 def test_chunked_equals_unchunked(chunk_rows):
     leaves = [t.requires_grad_() for t in random_case(batch=2, height=7, width=5, seed=9)]
