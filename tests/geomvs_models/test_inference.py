@@ -153,9 +153,14 @@ def test_the_estimator_interface_gives_the_official_call_exactly(tmp_path, offic
     batch = default_collate([DTUTestDataset(syn.testing_root, ["scan1"], nviews=3, max_h=64, max_w=96)[0]])
     with torch.inference_mode():
         official = load_transmvsnet(CHECKPOINT)(batch["imgs"], batch["proj_matrices"], batch["depth_values"])
-        depth, confidence = transmvsnet_estimator(CHECKPOINT)(*estimator_inputs(batch))
+        estimate = transmvsnet_estimator(CHECKPOINT)(*estimator_inputs(batch))
         finest = transmvsnet_estimator(CHECKPOINT, confidence="finest")(*estimator_inputs(batch)).confidence
+    depth, confidence = estimate
     assert torch.equal(depth, official["depth"]) and torch.equal(finest, official["photometric_confidence"])
+    # The stages' own confidences, coarsest first, at 1/4, 1/2 and full resolution: predict's stage preview.
+    assert len(estimate.stage_confidences) == 3
+    for s, stage in enumerate(estimate.stage_confidences, start=1):
+        assert torch.equal(stage, official[f"stage{s}"]["photometric_confidence"])
     stages = [official[f"stage{s}"]["photometric_confidence"][0].double().numpy() for s in (1, 2, 3)]
     np.testing.assert_allclose(confidence[0].numpy(), official_confidence(*stages), rtol=0, atol=1e-6)
     assert not torch.equal(confidence, finest)
