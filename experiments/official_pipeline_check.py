@@ -37,12 +37,19 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+import torch
+import trimesh
+from PIL import Image
+from scipy.spatial import cKDTree
+
+from geomvs.io import read_pfm
 
 # Runs the official script in a fresh interpreter: moves to CUDA become no-ops, then test.py runs as __main__.
 _OFFICIAL_SHIM = """
@@ -58,15 +65,20 @@ runpy.run_path({script!r}, run_name="__main__")
 """
 
 
-def _run(command: list[str], *, log: Path, cwd: Path | None = None) -> float:
-    """Run ``command``, its output appended to ``log``; returns the wall time (s); raises on failure."""
+def _run(command: list[str], *, log: Path, title: str | None = None, cwd: Path | None = None,
+         env: dict | None = None) -> float:
+    """Run ``command`` (its output appended to ``log`` after ``title``, default the command); its wall time (s).
+
+    Raises:
+        SystemExit: when it fails.
+    """
     start = time.perf_counter()
     with open(log, "a") as out:
-        out.write(f"$ {' '.join(command)}\n")
+        out.write(f"$ {title or ' '.join(command)}\n")
         out.flush()
-        done = subprocess.run(command, stdout=out, stderr=subprocess.STDOUT, cwd=cwd)
+        done = subprocess.run(command, stdout=out, stderr=subprocess.STDOUT, cwd=cwd, env=env)
     if done.returncode:
-        raise SystemExit(f"{command[0]} ... failed (exit {done.returncode}); see {log}")
+        raise SystemExit(f"{title or command[0]} ... failed (exit {done.returncode}); see {log}")
     return time.perf_counter() - start
 
 
@@ -74,10 +86,13 @@ def _geomvs(*args: str) -> list[str]:
     return [sys.executable, "-m", "geomvs", *args]
 
 
+def _read_cloud(path: Path) -> np.ndarray:
+    """A PLY's vertices, `(N, 3)` float64."""
+    return np.asarray(trimesh.load(path).vertices, dtype=np.float64)
+
+
 def _compare_clouds(ours: np.ndarray, official: np.ndarray, tolerance: float) -> dict:
     """Share of each cloud's points within ``tolerance`` (mm) of a point of the other."""
-    from scipy.spatial import cKDTree
-
     near_official = cKDTree(official).query(ours, distance_upper_bound=tolerance)[0] <= tolerance
     near_ours = cKDTree(ours).query(official, distance_upper_bound=tolerance)[0] <= tolerance
     return {
@@ -90,17 +105,11 @@ def _compare_clouds(ours: np.ndarray, official: np.ndarray, tolerance: float) ->
 
 
 def _read_mask(path: Path) -> np.ndarray:
-    from PIL import Image
-
     return np.asarray(Image.open(path)) > 127
 
 
-def compare(work: Path, scan: str, views: list[int], *, tolerance: float) -> dict:
-    """Per-view depth, confidence and masks, then the clouds, of ``{work}/official`` and ``{work}/geomvs``."""
-    import trimesh
-
-    from geomvs.io import read_pfm
-
+def compare(work: Path, scan: str, views: list[int]) -> list[dict]:
+    """Per-view depth, confidence and masks of ``{work}/official`` and ``{work}/geomvs``."""
     official, ours = work / "official" / scan, work / "geomvs" / scan
     per_view = []
     for view in views:
@@ -124,10 +133,7 @@ def compare(work: Path, scan: str, views: list[int], *, tolerance: float) -> dic
             record[f"{kind}_mask_share_official"] = float(mask_off.mean())
             record[f"{kind}_mask_share_geomvs"] = float(mask_ours.mean())
         per_view.append(record)
-    number = int(scan[4:])
-    cloud_off = np.asarray(trimesh.load(work / "official" / f"mvsnet{number:03d}_l3.ply").vertices, dtype=np.float64)
-    cloud_ours = np.asarray(trimesh.load(work / "geomvs" / f"{scan}.ply").vertices, dtype=np.float64)
-    return {"views": per_view, "cloud": _compare_clouds(cloud_ours, cloud_off, tolerance)}
+    return per_view
 
 
 def verdict(result: dict) -> list[tuple[str, float, str, bool]]:
@@ -189,17 +195,16 @@ def main(argv: list[str] | None = None) -> int:
                      "--interval_scale", "1.06", "--num_view", str(args.nviews), "--max_h", str(height),
                      "--max_w", str(width), "--filter_method", "normal", "--conf", str(args.conf),
                      "--thres_view", str(args.thres_view), "--num_worker", "1"]
-    if not (work / "official" / f"mvsnet{int(scan[4:]):03d}_l3.ply").is_file():
+    official_cloud = work / "official" / f"mvsnet{int(scan[4:]):03d}_l3.ply"
+    if not official_cloud.is_file():
         shim = _OFFICIAL_SHIM.format(threads=args.threads, code=str(code), argv=official_argv,
                                      script=str(code / "test.py"))
-        with open(log, "a") as out:
-            out.write(f"official: {' '.join(official_argv)}\n")
-        start = time.perf_counter()
-        done = subprocess.run([sys.executable, "-c", shim], cwd=code, env=env_threads,
-                              stdout=open(log, "a"), stderr=subprocess.STDOUT)
-        if done.returncode:
-            raise SystemExit(f"the official test.py failed (exit {done.returncode}); see {log}")
-        times["official_test_py_s"] = time.perf_counter() - start
+        times["official_test_py_s"] = _run([sys.executable, "-c", shim], log=log, title=" ".join(official_argv),
+                                           cwd=code, env=env_threads)
+
+    def fuse(out: Path) -> float:
+        return _run(_geomvs("fuse", "--out", str(out), "--method", "geometric", "--conf-threshold", str(args.conf),
+                            "--min-views", str(args.thres_view), "--sampling", args.sampling, "--quiet"), log=log)
 
     ours = work / "geomvs"
     if not (ours / f"{scan}.ply").is_file():
@@ -208,39 +213,31 @@ def main(argv: list[str] | None = None) -> int:
                                                  "--estimator", "transmvsnet", "--nviews", str(args.nviews),
                                                  "--max-h", str(height), "--max-w", str(width), "--device", "cpu",
                                                  "--quiet"), log=log)
-        times["geomvs_fuse_s"] = _run(_geomvs("fuse", "--out", str(ours), "--method", "geometric",
-                                              "--conf-threshold", str(args.conf), "--min-views", str(args.thres_view),
-                                              "--sampling", args.sampling, "--quiet"), log=log)
+        times["geomvs_fuse_s"] = fuse(ours)
 
     # The fusion alone: geomvs fuse on the official depth maps (test.py's output folder, its pair.txt added).
     alone_out = work / "fuse_official"
     if not (alone_out / f"{scan}.ply").is_file():
-        import shutil
-
         for sub in ("depth_est", "confidence", "cams", "images"):
             shutil.copytree(work / "official" / scan / sub, alone_out / scan / sub, dirs_exist_ok=True)
         shutil.copy(testing / scan / "pair.txt", alone_out / scan / "pair.txt")
-        times["geomvs_fuse_official_depth_s"] = _run(_geomvs("fuse", "--out", str(alone_out), "--method", "geometric",
-                                                             "--conf-threshold", str(args.conf), "--min-views",
-                                                             str(args.thres_view), "--sampling", args.sampling,
-                                                             "--quiet"), log=log)
+        times["geomvs_fuse_official_depth_s"] = fuse(alone_out)
+
+    import cv2  # only the official run needs OpenCV: its version, for the record
 
     views = sorted(int(p.stem) for p in (work / "official" / scan / "depth_est").glob("*.pfm"))
-    result = compare(work, scan, views, tolerance=args.tolerance)
-    import trimesh
-
-    result["fusion_of_official_depth"] = _compare_clouds(
-        np.asarray(trimesh.load(alone_out / f"{scan}.ply").vertices, dtype=np.float64),
-        np.asarray(trimesh.load(work / "official" / f"mvsnet{int(scan[4:]):03d}_l3.ply").vertices, dtype=np.float64),
-        args.tolerance)
-    import cv2
-    import torch
-
-    result.update(settings={"size": [height, width], "views": args.views, "nviews": args.nviews, "conf": args.conf,
-                            "thres_view": args.thres_view, "tolerance_mm": args.tolerance, "sampling": args.sampling,
-                            "opencv": cv2.__version__, "torch": torch.__version__, "threads": args.threads,
-                            "official_argv": official_argv[1:]},
-                  times=times)
+    official_points = _read_cloud(official_cloud)
+    result = {
+        "views": compare(work, scan, views),
+        "cloud": _compare_clouds(_read_cloud(ours / f"{scan}.ply"), official_points, args.tolerance),
+        "fusion_of_official_depth": _compare_clouds(_read_cloud(alone_out / f"{scan}.ply"), official_points,
+                                                    args.tolerance),
+        "settings": {"size": [height, width], "views": args.views, "nviews": args.nviews, "conf": args.conf,
+                     "thres_view": args.thres_view, "tolerance_mm": args.tolerance, "sampling": args.sampling,
+                     "opencv": cv2.__version__, "torch": torch.__version__, "threads": args.threads,
+                     "official_argv": official_argv[1:]},
+        "times": times,
+    }
     checks = verdict(result)
     result["criteria"] = [{"criterion": c, "value": v, "goal": g, "met": m} for c, v, g, m in checks]
     (work / "comparison.json").write_text(json.dumps(result, indent=2) + "\n")

@@ -247,6 +247,7 @@ def _round_trip(
     src_extrinsics: torch.Tensor,
     sampling: str = "bilinear",
 ) -> _RoundTrip:
+    _check_sampling(sampling)
     # Everything per pixel is planar (..., k, N) and out of place: on CPU, elementwise kernels over a
     # contiguous last dimension are several times faster than over small interleaved ones.
     batch, views, src_h, src_w = src_depths.shape
@@ -278,9 +279,6 @@ def _round_trip(
     back_shift = back_map[..., 3:].reshape(batch * views, 3, 1)
 
     depth = ref_depth.reshape(batch, 1, -1)
-    ref_h = torch.cat(
-        (_flat_pixels(height, width, ref_depth)[None] * depth, depth, torch.ones_like(depth)), dim=1
-    )  # (B, 4, N): (u d, v d, d, 1)
     tiny = torch.finfo(dtype).tiny
     if sampling == "opencv":
         # OpenCV rounds pixel coordinates, so they are computed as the official numpy code computes its
@@ -300,6 +298,9 @@ def _round_trip(
         inside = tapped.reshape(batch, views, -1) & (src_z > 0) & (depth > 0)
         grid = (pixels * torch.tensor([scale_x, scale_y], dtype=work, device=device)[:, None] - 1).to(dtype)
     else:
+        ref_h = torch.cat(
+            (_flat_pixels(height, width, ref_depth)[None] * depth, depth, torch.ones_like(depth)), dim=1
+        )  # (B, 4, N): (u d, v d, d, 1)
         fwd = torch.bmm(fwd_map, ref_h).reshape(batch, views, 3, -1)  # one GEMM for all source views
         src_z = fwd[:, :, 2]
         # Behind the camera the quotient is meaningless but must stay finite (CUDA reads a NaN grid as
@@ -410,7 +411,6 @@ def reproject_depth(
     (torch.Size([1, 2, 4, 5, 2]), torch.Size([1, 2, 4, 5]))
     """
     dims = _check_inputs(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics)
-    _check_sampling(sampling)
     trip = _round_trip(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics, sampling)
     batch, views, height, width = dims["B"], dims["S"], dims["H"], dims["W"]
     valid = trip.valid[:, :, None]
@@ -463,7 +463,6 @@ def geometric_consistency(
         :class:`GeometricConsistency`.
     """
     dims = _check_inputs(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics)
-    _check_sampling(sampling)
     trip = _round_trip(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics, sampling)
     dist, rel = _errors(trip, ref_depth)
     agree = trip.valid & (dist < pixel_threshold) & (rel < depth_threshold)
@@ -567,7 +566,6 @@ def dynamic_consistency(
     if int(min_views) < 1:
         raise ValueError(f"min_views: expected at least 1, got {min_views}")
     dims = _check_inputs(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics)
-    _check_sampling(sampling)
     trip = _round_trip(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics, sampling)
     batch, views, height, width = dims["B"], dims["S"], dims["H"], dims["W"]
     top = DYNAMIC_LEVELS[-1]

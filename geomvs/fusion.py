@@ -24,7 +24,7 @@ import torch
 from geomvs._optional import progress_bar
 from geomvs.cameras import projection_matrix
 from geomvs.checks import check_shapes
-from geomvs.consistency import SAMPLINGS, FilteredDepth, dynamic_consistency, filter_depth
+from geomvs.consistency import FilteredDepth, _check_sampling, dynamic_consistency, filter_depth
 from geomvs.io.ply import write_ply
 from geomvs.precision import at_least_float32
 
@@ -255,8 +255,7 @@ def iter_fused_views(
         raise ValueError(f"method: expected 'geometric' or 'dynamic', got {method!r}")
     if average not in ("depth", "points"):
         raise ValueError(f"average: expected 'depth' or 'points', got {average!r}")
-    if sampling not in SAMPLINGS:
-        raise ValueError(f"sampling: expected one of {', '.join(SAMPLINGS)}, got {sampling!r}")
+    _check_sampling(sampling)  # before any view is loaded
     min_views = _DEFAULT_MIN_VIEWS[method] if min_views is None else int(min_views)
     if min_views < 1:
         raise ValueError(f"min_views: expected at least 1, got {min_views}")

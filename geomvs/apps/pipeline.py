@@ -268,7 +268,12 @@ def _write_journal(folder: Path, me: int, world: int, settings: dict, views: lis
                    sizes: dict[str, list[int]]) -> None:
     write_record(folder / _JOURNAL.format(rank=me), {
         "command": "predict", "rank": me, "world": world, "settings": settings, "done": sorted(views),
-        "sizes": {str(view): sizes[str(view)] for view in views if str(view) in sizes}})
+        "sizes": _sizes_of(sizes, views)})
+
+
+def _sizes_of(sizes: dict[str, list[int]], views: list[int]) -> dict[str, list[int]]:
+    """The recorded sizes of ``views``, in their order (views not yet predicted have none)."""
+    return {str(view): sizes[str(view)] for view in views if str(view) in sizes}
 
 
 def _remove_journals(folder: Path) -> None:
@@ -282,7 +287,7 @@ def _write_manifest(out: Path, scan: str, settings: dict, expected: list[int], d
     write_record(out / scan / MANIFEST, {
         "command": "predict", "geomvs": _version(), "settings": settings, "views": expected,
         "done": sorted(set(done)), "complete": set(done) >= set(expected),
-        "sizes": {str(view): sizes[str(view)] for view in expected if str(view) in sizes},  # one order, however run
+        "sizes": _sizes_of(sizes, expected),  # one order, however run
     })
 
 
