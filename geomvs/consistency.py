@@ -25,6 +25,7 @@ reprojected depth.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from typing import NamedTuple
 
 import numpy as np
@@ -114,13 +115,26 @@ class FilteredDepth(NamedTuple):
     num_consistent: torch.Tensor
 
 
-class _RoundTrip(NamedTuple):
-    """Planar internals of the round trip, ``N = H * W``; entries where ``valid`` is False are finite garbage."""
+class _TripMaps(NamedTuple):
+    """The round trip's per-camera-pair matrices, formed once for all pixel chunks (``M = B * S``)."""
 
-    grid: torch.Tensor  # (B, S, 2, N): source (x, y) normalised to [-1, 1] (align_corners=True), clamped to [-2, 2]
-    src_depth: torch.Tensor  # (B, S, N): the sampled source depth
-    back: torch.Tensor  # (B, S, 3, N): reference homogeneous pixel (x' d', y' d', d')
-    valid: torch.Tensor  # (B, S, N)
+    fwd: torch.Tensor  # (B, 3S, 4): reference (u d, v d, d, 1) -> source (t_x z, t_y z, z), grid units
+    official: torch.Tensor | None  # (B, 3S, 4) float64: the same in pixels, as the official code forms it
+    back_rot: torch.Tensor  # (M, 3, 2): source grid (t_x, t_y) -> reference (x' d', y' d', d') per unit depth
+    back_col: torch.Tensor  # (M, 3, 1): the same for the homogeneous 1
+    back_shift: torch.Tensor  # (M, 3, 1): the translation
+    grid_scale: tuple[float, float]  # pixel -> grid units: t = x * scale - 1
+
+
+class _RoundTrip(NamedTuple):
+    """Planar internals of the round trip over ``n`` reference pixels; where ``valid`` is False, finite garbage."""
+
+    depth: torch.Tensor  # (B, 1, n): the reference depths
+    pixels: torch.Tensor  # (2, n): their pixel centres (u, v)
+    grid: torch.Tensor  # (B, S, 2, n): source (x, y) normalised to [-1, 1] (align_corners=True), clamped to [-2, 2]
+    src_depth: torch.Tensor  # (B, S, n): the sampled source depth
+    back: torch.Tensor  # (B, S, 3, n): reference homogeneous pixel (x' d', y' d', d')
+    valid: torch.Tensor  # (B, S, n)
 
 
 def _check_inputs(
@@ -130,17 +144,21 @@ def _check_inputs(
     ref_extrinsics: torch.Tensor,
     src_intrinsics: torch.Tensor,
     src_extrinsics: torch.Tensor,
+    mask: torch.Tensor | None = None,
 ) -> dict[str, int]:
-    dims = check_shapes(
-        {
-            "ref_depth": (ref_depth, "B H W"),
-            "src_depths": (src_depths, "B S Hs Ws"),
-            "ref_intrinsics": (ref_intrinsics, "B 3 3"),
-            "ref_extrinsics": (ref_extrinsics, "B 4 4"),
-            "src_intrinsics": (src_intrinsics, "B S 3 3"),
-            "src_extrinsics": (src_extrinsics, "B S 4 4"),
-        }
-    )
+    specs = {
+        "ref_depth": (ref_depth, "B H W"),
+        "src_depths": (src_depths, "B S Hs Ws"),
+        "ref_intrinsics": (ref_intrinsics, "B 3 3"),
+        "ref_extrinsics": (ref_extrinsics, "B 4 4"),
+        "src_intrinsics": (src_intrinsics, "B S 3 3"),
+        "src_extrinsics": (src_extrinsics, "B S 4 4"),
+    }
+    if mask is not None:
+        specs["mask"] = (mask, "B H W")
+    dims = check_shapes(specs)
+    if mask is not None and mask.dtype != torch.bool:
+        raise ValueError(f"mask: expected a bool tensor, got {mask.dtype}")
     if not ref_depth.is_floating_point() or src_depths.dtype != ref_depth.dtype:
         raise ValueError(
             f"ref_depth, src_depths: expected one floating dtype, got {ref_depth.dtype} and {src_depths.dtype}"
@@ -238,28 +256,30 @@ def _official_pixel_map(
     return torch.from_numpy(maps).to(ref_intrinsics.device)
 
 
-def _round_trip(
-    ref_depth: torch.Tensor,
-    src_depths: torch.Tensor,
+# Reference pixels per chunk times source views and batch. The round trip holds about a dozen temporaries of
+# that many values (4 bytes each in float32): 2**22 caps them near 200 MB whatever the image size, without
+# splitting the usual sizes (a 512x640 map with 10 sources is 3.3e6 values).
+_CHUNK_VALUES = 2**22
+
+
+def _trip_maps(
     ref_intrinsics: torch.Tensor,
     ref_extrinsics: torch.Tensor,
     src_intrinsics: torch.Tensor,
     src_extrinsics: torch.Tensor,
-    sampling: str = "bilinear",
-) -> _RoundTrip:
-    _check_sampling(sampling)
-    # Everything per pixel is planar (..., k, N) and out of place: on CPU, elementwise kernels over a
-    # contiguous last dimension are several times faster than over small interleaved ones.
-    batch, views, src_h, src_w = src_depths.shape
-    height, width = ref_depth.shape[-2:]
-    dtype, device = ref_depth.dtype, ref_depth.device
+    src_size: tuple[int, int],
+    dtype: torch.dtype,
+    sampling: str,
+) -> _TripMaps:
+    batch, views = src_intrinsics.shape[:2]
+    src_h, src_w = src_size
+    device = ref_intrinsics.device
     # The composed pixel maps mix focal lengths with translations (both ~1e3 in DTU's mm): composing
     # and inverting them in float64 keeps them exact to the working precision (MPS has no float64).
     work = dtype if device.type == "mps" else torch.float64
     ref_k = ref_intrinsics[:, None].expand(-1, views, -1, -1).to(work)
     ref_e = ref_extrinsics[:, None].expand(-1, views, -1, -1).to(work)
-    src_k, src_e = src_intrinsics.to(work), src_extrinsics.to(work)
-    src_from_ref = pixel_transform(ref_k, ref_e, src_k, src_e)  # (B, S, 4, 4)
+    src_from_ref = pixel_transform(ref_k, ref_e, src_intrinsics.to(work), src_extrinsics.to(work))  # (B, S, 4, 4)
     ref_from_src = torch.linalg.inv(src_from_ref)[..., :3, :]
     src_from_ref = src_from_ref[..., :3, :]
     # grid_sample's align_corners=True coordinates t = x * sx - 1 are folded into the matrices:
@@ -269,39 +289,104 @@ def _round_trip(
     from_grid = torch.tensor(
         [[1 / scale_x, 0.0, 1 / scale_x], [0.0, 1 / scale_y, 1 / scale_y], [0.0, 0.0, 1.0]], dtype=work, device=device
     )
-    fwd_map = (to_grid @ src_from_ref).to(dtype).reshape(batch, 3 * views, 4).contiguous()
-    back_map = ref_from_src.clone()
-    back_map[..., :3] = ref_from_src[..., :3] @ from_grid
-    back_map = back_map.to(dtype)
-    # BLAS takes the fast path only for contiguous operands.
-    back_rot = back_map[..., :2].reshape(batch * views, 3, 2).contiguous()
-    back_col = back_map[..., 2:3].reshape(batch * views, 3, 1)
-    back_shift = back_map[..., 3:].reshape(batch * views, 3, 1)
-
-    depth = ref_depth.reshape(batch, 1, -1)
-    tiny = torch.finfo(dtype).tiny
+    fwd = (to_grid @ src_from_ref).to(dtype).reshape(batch, 3 * views, 4).contiguous()
+    back = ref_from_src.clone()
+    back[..., :3] = ref_from_src[..., :3] @ from_grid
+    back = back.to(dtype)
+    official = None
     if sampling == "opencv":
+        official = _official_pixel_map(ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics).to(work)
+        official = official.reshape(batch, 3 * views, 4)
+    return _TripMaps(
+        fwd,
+        official,
+        # BLAS takes the fast path only for contiguous operands.
+        back[..., :2].reshape(batch * views, 3, 2).contiguous(),
+        back[..., 2:3].reshape(batch * views, 3, 1),
+        back[..., 3:].reshape(batch * views, 3, 1),
+        (scale_x, scale_y),
+    )
+
+
+class _Chunk(NamedTuple):
+    """Where one round trip's ``n`` pixels lie in the full `(B, ..., H * W)` outputs."""
+
+    batch: slice  # the batch elements it covers (all of them, or one when pixels are selected)
+    pixels: slice | torch.Tensor  # its flat pixel indices, a range or `(n,)` int64
+    trip: _RoundTrip
+
+
+def _round_trips(
+    ref_depth: torch.Tensor,
+    src_depths: torch.Tensor,
+    ref_intrinsics: torch.Tensor,
+    ref_extrinsics: torch.Tensor,
+    src_intrinsics: torch.Tensor,
+    src_extrinsics: torch.Tensor,
+    sampling: str = "bilinear",
+    mask: torch.Tensor | None = None,
+) -> Iterator[_Chunk]:
+    """The round trip of the reference pixels, in chunks: all pixels row-major, or those ``mask`` `(B, H, W)` keeps."""
+    _check_sampling(sampling)
+    batch, views, src_h, src_w = src_depths.shape
+    height, width = ref_depth.shape[-2:]
+    maps = _trip_maps(ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics, (src_h, src_w),
+                      ref_depth.dtype, sampling)
+    depths = ref_depth.reshape(batch, 1, -1)
+    pixels = _flat_pixels(height, width, ref_depth)
+    if mask is None:
+        step = max(1, _CHUNK_VALUES // (batch * views))
+        for start in range(0, height * width, step):
+            columns = slice(start, start + step)
+            trip = _round_trip(maps, depths[..., columns], pixels[:, columns], src_depths, sampling)
+            yield _Chunk(slice(None), columns, trip)
+        return
+    # Each batch element has its own pixels: one element at a time, with its own cameras.
+    step = max(1, _CHUNK_VALUES // views)
+    for b in range(batch):
+        rows, planes = slice(b, b + 1), slice(b * views, (b + 1) * views)
+        own = _TripMaps(
+            maps.fwd[rows], None if maps.official is None else maps.official[rows],
+            maps.back_rot[planes], maps.back_col[planes], maps.back_shift[planes], maps.grid_scale,
+        )
+        selected = mask[b].reshape(-1).nonzero()[:, 0]
+        for start in range(0, len(selected), step):
+            columns = selected[start:start + step]
+            trip = _round_trip(own, depths[rows].index_select(-1, columns), pixels.index_select(-1, columns),
+                               src_depths[rows], sampling)
+            yield _Chunk(rows, columns, trip)
+
+
+def _round_trip(
+    maps: _TripMaps, depth: torch.Tensor, pixels: torch.Tensor, src_depths: torch.Tensor, sampling: str
+) -> _RoundTrip:
+    # Everything per pixel is planar (..., k, n) and out of place: on CPU, elementwise kernels over a
+    # contiguous last dimension are several times faster than over small interleaved ones.
+    batch, views, src_h, src_w = src_depths.shape
+    dtype = depth.dtype
+    tiny = torch.finfo(dtype).tiny
+    if maps.official is not None:
         # OpenCV rounds pixel coordinates, so they are computed as the official numpy code computes its
         # cv2.remap maps: its float32 camera matrices applied in float64, handed over as float32 (float32
         # arithmetic would tip a coordinate within ~1e-3 of a rounding tie once in a few hundred samples).
         # Grid units for the way back, unrounded as the official code lifts them.
-        pixel_map = _official_pixel_map(ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics).to(work)
+        work = maps.official.dtype
         wide = depth.to(work)  # (u d, v d) exact, as numpy's int64 pixels times float32 depths are
-        wide_h = torch.cat((_flat_pixels(height, width, wide)[None] * wide, wide, torch.ones_like(wide)), dim=1)
-        fwd = torch.bmm(pixel_map.reshape(batch, 3 * views, 4), wide_h).reshape(batch, views, 3, -1)
+        wide_h = torch.cat((pixels.to(work)[None] * wide, wide, torch.ones_like(wide)), dim=1)
+        fwd = torch.bmm(maps.official, wide_h).reshape(batch, views, 3, -1)
         src_z = fwd[:, :, 2]
-        pixels = (fwd[:, :, :2] / src_z.clamp(min=torch.finfo(work).tiny)[:, :, None]).clamp(-1e6, 1e6)
+        xy = (fwd[:, :, :2] / src_z.clamp(min=torch.finfo(work).tiny)[:, :, None]).clamp(-1e6, 1e6)
         sampled, tapped = _remap_opencv(src_depths.reshape(batch * views, src_h, src_w),
-                                        pixels.reshape(batch * views, 2, -1).float())
+                                        xy.reshape(batch * views, 2, -1).float())
         sampled = sampled[:, None]
         src_z = src_z.to(dtype)
-        inside = tapped.reshape(batch, views, -1) & (src_z > 0) & (depth > 0)
-        grid = (pixels * torch.tensor([scale_x, scale_y], dtype=work, device=device)[:, None] - 1).to(dtype)
+        inside = tapped.reshape(batch, views, -1)
+        inside &= src_z > 0
+        inside &= depth > 0
+        grid = (xy * torch.tensor(maps.grid_scale, dtype=work, device=depth.device)[:, None] - 1).to(dtype)
     else:
-        ref_h = torch.cat(
-            (_flat_pixels(height, width, ref_depth)[None] * depth, depth, torch.ones_like(depth)), dim=1
-        )  # (B, 4, N): (u d, v d, d, 1)
-        fwd = torch.bmm(fwd_map, ref_h).reshape(batch, views, 3, -1)  # one GEMM for all source views
+        ref_h = torch.cat((pixels[None] * depth, depth, torch.ones_like(depth)), dim=1)  # (B, 4, n): (u d, v d, d, 1)
+        fwd = torch.bmm(maps.fwd, ref_h).reshape(batch, views, 3, -1)  # one GEMM for all source views
         src_z = fwd[:, :, 2]
         # Behind the camera the quotient is meaningless but must stay finite (CUDA reads a NaN grid as
         # pixel 0): the clamps keep it finite and off the image, and `inside` drops it anyway.
@@ -309,7 +394,10 @@ def _round_trip(
         # A few ulps of slack keep pixel centres that land exactly on the border (a source camera equal to
         # the reference, say) inside despite rounding; bilinear weights there are ~1e-6 off the border.
         edge = 1 + 32 * torch.finfo(dtype).eps
-        inside = (torch.maximum(grid[:, :, 0].abs(), grid[:, :, 1].abs()) <= edge) & (src_z > 0) & (depth > 0)
+        bound = grid.detach().abs()
+        inside = torch.maximum(bound[:, :, 0], bound[:, :, 1], out=bound[:, :, 0]) <= edge
+        inside &= src_z > 0
+        inside &= depth > 0
         sampled = F.grid_sample(
             src_depths.reshape(batch * views, 1, src_h, src_w),
             grid.reshape(batch * views, 2, 1, -1).permute(0, 2, 3, 1),
@@ -319,28 +407,31 @@ def _round_trip(
         ).reshape(batch * views, 1, -1)
 
     # (x' d', y' d', d') = R_back @ (t_x, t_y, 1) * d_src + shift.
-    rotated = torch.bmm(back_rot, grid.reshape(batch * views, 2, -1)) + back_col
-    back = torch.addcmul(back_shift, rotated, sampled).reshape(batch, views, 3, -1)
+    rotated = torch.bmm(maps.back_rot, grid.reshape(batch * views, 2, -1)) + maps.back_col
+    back = torch.addcmul(maps.back_shift, rotated, sampled).reshape(batch, views, 3, -1)
     sampled = sampled.reshape(batch, views, -1)
-    valid = inside & (sampled > 0) & (back[:, :, 2] > 0)
-    return _RoundTrip(grid, sampled, back, valid)
+    valid = inside
+    valid &= sampled > 0
+    valid &= back[:, :, 2] > 0
+    return _RoundTrip(depth, pixels, grid, sampled, back, valid)
 
 
-def _errors(
-    trip: _RoundTrip, ref_depth: torch.Tensor, *, depth_scale: float = 1.0
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Reprojection distance and ``depth_scale`` times the relative depth difference, ``(B, S, N)`` each.
+def _errors(trip: _RoundTrip, *, depth_scale: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Reprojection distance and ``depth_scale`` times the relative depth difference, ``(B, S, n)`` each.
 
-    Never NaN: where the round trip is invalid the values are finite garbage or inf.
+    They only feed thresholds, so they carry no gradient and are computed in place where possible (several
+    times cheaper than fresh buffers at these sizes). Never NaN: where the round trip is invalid the values
+    are finite garbage or inf.
     """
-    batch, height, width = ref_depth.shape
-    back_z = trip.back[:, :, 2]
-    tiny = torch.finfo(ref_depth.dtype).tiny
-    offset = trip.back[:, :, :2] / back_z.clamp(min=tiny)[:, :, None] - _flat_pixels(height, width, ref_depth)
+    back, depth = trip.back.detach(), trip.depth.detach()
+    back_z = back[:, :, 2]
+    tiny = torch.finfo(depth.dtype).tiny
+    offset = back[:, :, :2] / back_z.clamp(min=tiny)[:, :, None]
+    offset -= trip.pixels
     dist = torch.hypot(offset[:, :, 0], offset[:, :, 1])
-    depth = ref_depth.reshape(batch, 1, -1)
+    rel = back_z - depth
     # One division per pixel instead of per pixel and view.
-    rel = (back_z - depth).abs() * (depth_scale / depth.clamp(min=tiny))
+    rel.abs_().mul_(depth_scale / depth.clamp(min=tiny))
     return dist, rel
 
 
@@ -349,28 +440,62 @@ def _count_dtype(views: int) -> torch.dtype:
     return torch.uint8 if views < 256 else torch.int64
 
 
+def _world_from_pixels(intrinsics: torch.Tensor, extrinsics: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """``(x d, y d, d, 1)`` -> world, `(B, 3, 4)`: the inverse projection matrix, inverted in float64."""
+    work = dtype if intrinsics.device.type == "mps" else torch.float64
+    return torch.linalg.inv(projection_matrix(intrinsics.to(work), extrinsics.to(work)))[:, :3].to(dtype)
+
+
 def _averaged(
-    trip: _RoundTrip,
-    agree: torch.Tensor,
-    count: torch.Tensor,
-    ref_depth: torch.Tensor,
-    ref_intrinsics: torch.Tensor,
-    ref_extrinsics: torch.Tensor,
+    trip: _RoundTrip, agree: torch.Tensor, count: torch.Tensor, world_from_pix: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Mean depth ``(B, H, W)`` and mean world point ``(B, H, W, 3)`` over the reference and agreeing views."""
+    """Mean depth `(B, n)` and mean world point `(B, 3, n)` over the reference and agreeing views."""
+    weighted = trip.back * agree.to(trip.depth.dtype)[:, :, None]  # (B, S, 3, n)
+    # Summed view after view: a reduction kernel may split the views between threads depending on n, and
+    # the result must not depend on how the pixels were chunked or selected.
+    summed = weighted[:, 0]
+    for view in range(1, weighted.shape[1]):
+        summed = summed + weighted[:, view]  # (B, 3, n)
+    own = torch.cat((trip.pixels[None] * trip.depth, trip.depth), dim=1)
+    mean = (summed + own) / (count[:, None] + 1).to(trip.depth.dtype)  # mean of (x d, y d, d)
+    # The mean homogeneous pixel maps to the mean world point: one GEMM, the same map as
+    # cameras.unproject without its per-point overhead.
+    points = torch.baddbmm(world_from_pix[:, :, 3:], world_from_pix[:, :, :3].contiguous(), mean)
+    return mean[:, 2], points
+
+
+def _assembled(chunks: list[tuple[_Chunk, tuple[torch.Tensor, ...]]], fills: tuple[torch.Tensor, ...] | None):
+    """Per-chunk results `(b, ..., n)` placed in the full outputs `(B, ..., H * W)`.
+
+    Without ``fills`` the chunks tile the image in order and are joined; with them (pixels were selected),
+    each output starts as its fill and receives the chunks' values at their pixels (out of place for autograd).
+    """
+    if fills is None:
+        return [torch.cat(field, dim=-1) if len(field) > 1 else field[0] for field in zip(*(v for _, v in chunks))]
+    outputs = [fill.clone() for fill in fills]
+    for chunk, values in chunks:
+        for output, value in zip(outputs, values):
+            output[chunk.batch].index_copy_(-1, chunk.pixels, value)
+    return outputs
+
+
+def _unchecked(
+    ref_depth: torch.Tensor, world_from_pix: torch.Tensor, count_dtype: torch.dtype, views: int | None = None
+) -> tuple[torch.Tensor, ...]:
+    """What a pixel left out by ``mask`` gets, `(B, ..., H * W)`: no agreeing view, so its own depth and point.
+
+    The fills, in order: agreement `(B, S, N)` (only with ``views``), count `(B, N)`, mean depth `(B, N)`,
+    mean point `(B, 3, N)`.
+    """
     batch, height, width = ref_depth.shape
-    dtype = ref_depth.dtype
-    summed = (trip.back * agree.to(dtype)[:, :, None]).sum(dim=1)  # (B, 3, N)
     depth = ref_depth.reshape(batch, 1, -1)
     own = torch.cat((_flat_pixels(height, width, ref_depth)[None] * depth, depth), dim=1)
-    mean = (summed + own) / (count.reshape(batch, 1, -1) + 1).to(dtype)  # mean of (x d, y d, d)
-    # (x d, y d, d, 1) -> world is the inverse projection matrix, so the mean homogeneous pixel maps to
-    # the mean world point. One GEMM, the same map as cameras.unproject without its per-point overhead.
-    work = dtype if ref_depth.device.type == "mps" else torch.float64
-    world_from_pix = torch.linalg.inv(projection_matrix(ref_intrinsics.to(work), ref_extrinsics.to(work)))
-    world_from_pix = world_from_pix[:, :3].to(dtype)
-    points = torch.baddbmm(world_from_pix[:, :, 3:], world_from_pix[:, :, :3].contiguous(), mean)
-    return mean[:, 2].reshape(batch, height, width), points.transpose(1, 2).reshape(batch, height, width, 3)
+    points = torch.baddbmm(world_from_pix[:, :, 3:], world_from_pix[:, :, :3].contiguous(), own)
+    count = torch.zeros(batch, height * width, dtype=count_dtype, device=ref_depth.device)
+    fills = (count.bool(), count, depth[:, 0], points)
+    if views is not None:
+        fills = (count[:, None].bool().expand(-1, views, -1), *fills[1:])
+    return fills
 
 
 @full_precision
@@ -411,22 +536,31 @@ def reproject_depth(
     (torch.Size([1, 2, 4, 5, 2]), torch.Size([1, 2, 4, 5]))
     """
     dims = _check_inputs(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics)
-    trip = _round_trip(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics, sampling)
     batch, views, height, width = dims["B"], dims["S"], dims["H"], dims["W"]
-    valid = trip.valid[:, :, None]
     zero = torch.zeros((), dtype=ref_depth.dtype, device=ref_depth.device)
     half_size = torch.tensor(
         [(dims["Ws"] - 1) / 2, (dims["Hs"] - 1) / 2], dtype=ref_depth.dtype, device=ref_depth.device
     )[:, None]
-    src_xy = torch.where(valid, (trip.grid + 1) * half_size, zero)
-    back_z = trip.back[:, :, 2:]
-    back_xy = torch.where(valid, trip.back[:, :, :2] / torch.where(valid, back_z, 1.0), zero)
+    chunks = []
+    for chunk in _round_trips(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics,
+                              sampling):
+        trip = chunk.trip
+        valid = trip.valid[:, :, None]
+        back_z = trip.back[:, :, 2:]
+        chunks.append((chunk, (
+            torch.where(valid, (trip.grid + 1) * half_size, zero),
+            torch.where(trip.valid, trip.src_depth, zero),
+            torch.where(valid, trip.back[:, :, :2] / torch.where(valid, back_z, 1.0), zero),
+            torch.where(valid, back_z, zero),
+            trip.valid,
+        )))
+    src_xy, src_depth, back_xy, back_z, valid = _assembled(chunks, None)
     return Reprojection(
         src_xy=src_xy.transpose(-1, -2).reshape(batch, views, height, width, 2),
-        src_depth=torch.where(trip.valid, trip.src_depth, zero).reshape(batch, views, height, width),
+        src_depth=src_depth.reshape(batch, views, height, width),
         reprojected_xy=back_xy.transpose(-1, -2).reshape(batch, views, height, width, 2),
-        reprojected_depth=torch.where(valid, back_z, zero).reshape(batch, views, height, width),
-        valid=trip.valid.reshape(batch, views, height, width),
+        reprojected_depth=back_z.reshape(batch, views, height, width),
+        valid=valid.reshape(batch, views, height, width),
     )
 
 
@@ -442,6 +576,7 @@ def geometric_consistency(
     pixel_threshold: float = 1.0,
     depth_threshold: float = 0.01,
     sampling: str = "bilinear",
+    mask: torch.Tensor | None = None,
 ) -> GeometricConsistency:
     """Which source views agree with each reference pixel (MVSNet's ``check_geometric_consistency``).
 
@@ -458,19 +593,38 @@ def geometric_consistency(
         pixel_threshold: reprojection distance bound in reference pixels.
         depth_threshold: relative depth difference bound.
         sampling: ``"bilinear"`` or ``"opencv"`` (the official ``cv2.remap``; see the module docstring).
+        mask: shape `(B, H, W)` bool: check only these reference pixels (e.g. those a photometric mask keeps;
+            the others cost nothing). A pixel left out is treated as one no source view agrees with: no
+            agreeing view, its own depth and point. ``None`` checks every pixel.
 
     Returns:
         :class:`GeometricConsistency`.
+
+    Raises:
+        ValueError: on mismatched shapes, non-floating or differing depth dtypes, a non-bool mask, or
+            non-finite inputs.
     """
-    dims = _check_inputs(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics)
-    trip = _round_trip(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics, sampling)
-    dist, rel = _errors(trip, ref_depth)
-    agree = trip.valid & (dist < pixel_threshold) & (rel < depth_threshold)
-    count = agree.sum(dim=1, dtype=_count_dtype(dims["S"]))
-    mean_depth, points = _averaged(trip, agree, count, ref_depth, ref_intrinsics, ref_extrinsics)
-    count = count.to(torch.int64).reshape(dims["B"], dims["H"], dims["W"])
-    masks = agree.reshape(dims["B"], dims["S"], dims["H"], dims["W"])
-    return GeometricConsistency(masks, count, mean_depth, points)
+    dims = _check_inputs(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics, mask)
+    world_from_pix = _world_from_pixels(ref_intrinsics, ref_extrinsics, ref_depth.dtype)
+    count_dtype = _count_dtype(dims["S"])
+    chunks = []
+    for chunk in _round_trips(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics,
+                              sampling, mask):
+        dist, rel = _errors(chunk.trip)
+        agree = dist < pixel_threshold
+        agree &= rel < depth_threshold
+        agree &= chunk.trip.valid
+        count = agree.sum(dim=1, dtype=count_dtype)
+        chunks.append((chunk, (agree, count, *_averaged(chunk.trip, agree, count, world_from_pix[chunk.batch]))))
+    fills = None if mask is None else _unchecked(ref_depth, world_from_pix, count_dtype, dims["S"])
+    agree, count, mean_depth, points = _assembled(chunks, fills)
+    batch, height, width = dims["B"], dims["H"], dims["W"]
+    return GeometricConsistency(
+        agree.reshape(batch, dims["S"], height, width),
+        count.to(torch.int64).reshape(batch, height, width),
+        mean_depth.reshape(batch, height, width),
+        points.transpose(1, 2).reshape(batch, height, width, 3),
+    )
 
 
 @full_precision
@@ -486,6 +640,7 @@ def filter_depth(
     pixel_threshold: float = 1.0,
     depth_threshold: float = 0.01,
     sampling: str = "bilinear",
+    mask: torch.Tensor | None = None,
 ) -> FilteredDepth:
     """Keep reference pixels that at least ``min_views`` source views agree with (MVSNet's rule).
 
@@ -500,6 +655,7 @@ def filter_depth(
         pixel_threshold: see :func:`geometric_consistency`.
         depth_threshold: see :func:`geometric_consistency`.
         sampling: see :func:`geometric_consistency`.
+        mask: see :func:`geometric_consistency`.
 
     Returns:
         :class:`FilteredDepth`.
@@ -519,9 +675,10 @@ def filter_depth(
         pixel_threshold=pixel_threshold,
         depth_threshold=depth_threshold,
         sampling=sampling,
+        mask=mask,
     )
-    mask = result.num_consistent >= int(min_views)
-    return FilteredDepth(mask, result.depth, result.points, result.num_consistent)
+    kept = result.num_consistent >= int(min_views)
+    return FilteredDepth(kept, result.depth, result.points, result.num_consistent)
 
 
 @full_precision
@@ -535,6 +692,7 @@ def dynamic_consistency(
     *,
     min_views: int = 3,
     sampling: str = "bilinear",
+    mask: torch.Tensor | None = None,
 ) -> FilteredDepth:
     """TransMVSNet's dynamic consistency check (from D2HC-RMVSNet / AA-RMVSNet).
 
@@ -556,6 +714,7 @@ def dynamic_consistency(
         src_extrinsics: shape `(B, S, 4, 4)`.
         min_views: views passing level 10 that suffice on their own (the official ``--thres_view``, default 3).
         sampling: see :func:`geometric_consistency`.
+        mask: see :func:`geometric_consistency`; a pixel left out is not kept.
 
     Returns:
         :class:`FilteredDepth`, ``num_consistent`` counting the views that pass level 10.
@@ -565,29 +724,38 @@ def dynamic_consistency(
     """
     if int(min_views) < 1:
         raise ValueError(f"min_views: expected at least 1, got {min_views}")
-    dims = _check_inputs(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics)
-    trip = _round_trip(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics, sampling)
+    dims = _check_inputs(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics, mask)
     batch, views, height, width = dims["B"], dims["S"], dims["H"], dims["W"]
     top = DYNAMIC_LEVELS[-1]
-    # Level i passes iff 4 dist < i and 1300 rel < i, i.e. iff floor(max(4 dist, 1300 rel)) <= i - 1:
-    # one integer code per view, clamped to `top` (passes no level) and forced there where invalid.
-    # The thresholds grow with i, so passing a level implies passing all the higher ones.
-    dist, scaled_rel = _errors(trip, ref_depth, depth_scale=1300.0)
-    code = torch.maximum(dist * 4, scaled_rel).clamp(max=top).to(torch.uint8)
-    code = torch.maximum(code, (~trip.valid).to(torch.uint8) * top)
     count_dtype = _count_dtype(views)
-    histogram = torch.zeros(batch, top + 1, code.shape[-1], dtype=count_dtype, device=code.device)
-    histogram.scatter_add_(1, code.long(), torch.ones((), dtype=count_dtype, device=code.device).expand(code.shape))
-    # Running sum over codes: at_most = #views with code <= j, i.e. passing level j + 1.
-    at_most = histogram[:, 0]
-    keep = torch.zeros_like(at_most, dtype=torch.bool)
-    for j in range(1, top):
-        at_most = at_most + histogram[:, j]
-        if DYNAMIC_LEVELS[0] <= j + 1 <= min(views, top):
-            keep |= at_most >= j + 1
-    count = at_most  # views passing level 10
-    keep |= count >= int(min_views)
-    mean_depth, points = _averaged(trip, code < top, count, ref_depth, ref_intrinsics, ref_extrinsics)
+    world_from_pix = _world_from_pixels(ref_intrinsics, ref_extrinsics, ref_depth.dtype)
+    chunks = []
+    for chunk in _round_trips(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics,
+                              sampling, mask):
+        trip = chunk.trip
+        # Level i passes iff 4 dist < i and 1300 rel < i, i.e. iff floor(max(4 dist, 1300 rel)) <= i - 1:
+        # one integer code per view, clamped to `top` (passes no level) and forced there where invalid.
+        # The thresholds grow with i, so passing a level implies passing all the higher ones.
+        dist, scaled_rel = _errors(trip, depth_scale=1300.0)
+        code = torch.maximum(dist.mul_(4), scaled_rel, out=dist).clamp_(max=top).to(torch.uint8)
+        code.masked_fill_(~trip.valid, top)
+        histogram = torch.zeros(code.shape[0], top + 1, code.shape[-1], dtype=count_dtype, device=code.device)
+        histogram.scatter_add_(1, code.long(), torch.ones((), dtype=count_dtype, device=code.device).expand(code.shape))
+        # Running sum over codes: at_most = #views with code <= j, i.e. passing level j + 1.
+        at_most = histogram[:, 0]
+        keep = torch.zeros_like(at_most, dtype=torch.bool)
+        for j in range(1, top):
+            at_most = at_most + histogram[:, j]
+            if DYNAMIC_LEVELS[0] <= j + 1 <= min(views, top):
+                keep |= at_most >= j + 1
+        count = at_most  # views passing level 10
+        keep |= count >= int(min_views)
+        chunks.append((chunk, (keep, count, *_averaged(trip, code < top, count, world_from_pix[chunk.batch]))))
+    fills = None if mask is None else _unchecked(ref_depth, world_from_pix, count_dtype)
+    keep, count, mean_depth, points = _assembled(chunks, fills)
     return FilteredDepth(
-        keep.reshape(batch, height, width), mean_depth, points, count.to(torch.int64).reshape(batch, height, width)
+        keep.reshape(batch, height, width),
+        mean_depth.reshape(batch, height, width),
+        points.transpose(1, 2).reshape(batch, height, width, 3),
+        count.to(torch.int64).reshape(batch, height, width),
     )

@@ -165,6 +165,7 @@ def _fuse_one(
     depth_threshold: float,
     average: Average,
     sampling: str,
+    confident_only: bool,
 ) -> FusedView:
     height, width = ref.depth.shape
     if not sources:
@@ -182,17 +183,21 @@ def _fuse_one(
         torch.stack([s.intrinsics.to(ref.intrinsics.dtype) for s in sources])[None],
         torch.stack([s.extrinsics.to(ref.extrinsics.dtype) for s in sources])[None],
     )
+    photo = torch.ones_like(ref.depth, dtype=torch.bool)
+    if ref.confidence is not None and conf_threshold is not None:
+        photo = ref.confidence > conf_threshold
+    # Pixels without a depth never agree with a view: they need no check, and leaving them out changes
+    # nothing. With confident_only the photometric mask's rejects are left out too (their geo mask is False).
+    checked = (ref.depth > 0) & photo if confident_only else ref.depth > 0
+    check = None if bool(checked.all()) else checked[None]
     if method == "geometric":
         result: FilteredDepth = filter_depth(
             *args, min_views=min_views, pixel_threshold=pixel_threshold, depth_threshold=depth_threshold,
-            sampling=sampling,
+            sampling=sampling, mask=check,
         )
     else:
-        result = dynamic_consistency(*args, min_views=min_views, sampling=sampling)
+        result = dynamic_consistency(*args, min_views=min_views, sampling=sampling, mask=check)
     geo = result.mask[0]
-    photo = torch.ones_like(geo)
-    if ref.confidence is not None and conf_threshold is not None:
-        photo = ref.confidence > conf_threshold
     mask = geo & photo
     index = mask.reshape(-1).nonzero()[:, 0]
     if average == "depth":
@@ -220,6 +225,7 @@ def iter_fused_views(
     depth_threshold: float = 0.01,
     average: Average = "depth",
     sampling: str = "bilinear",
+    confident_only: bool = False,
     device: torch.device | str | None = None,
     progress: bool | str = True,
 ) -> Iterator[FusedView]:
@@ -241,6 +247,10 @@ def iter_fused_views(
         average: ``"depth"`` (official) or ``"points"``; see the module docstring.
         sampling: how a source depth map is sampled, ``"bilinear"`` or ``"opencv"`` (the official ``cv2.remap``,
             :mod:`geomvs.consistency`).
+        confident_only: check only the pixels the photometric mask keeps, which are the only ones that can
+            give points: the same points, faster, but each view's ``geo_mask`` is then False wherever
+            ``photo_mask`` is. :func:`fuse_views` and :func:`fuse_depth_maps`, which return only the points,
+            default to True.
         device: where to compute (default: where the loader puts the tensors).
         progress: show a tqdm progress bar; a string shows it with that label (e.g. ``"fuse scan1"``).
 
@@ -290,6 +300,7 @@ def iter_fused_views(
             depth_threshold=depth_threshold,
             average=average,
             sampling=sampling,
+            confident_only=confident_only,
         )
 
 
@@ -303,11 +314,12 @@ def fuse_views(
     Args:
         load_view: view id -> :class:`FusionView`.
         pairs: ``(ref_view, [src_view, ...])`` entries.
-        **options: the keyword options of :func:`iter_fused_views`.
+        **options: the keyword options of :func:`iter_fused_views` (``confident_only`` defaults to True here).
 
     Returns:
         :class:`FusedCloud`, points in the order of ``pairs``.
     """
+    options.setdefault("confident_only", True)
     points, colors, views = [], [], []
     for fused in iter_fused_views(load_view, pairs, **options):
         points.append(fused.points)

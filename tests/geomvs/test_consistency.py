@@ -10,6 +10,7 @@ import torch
 from geomvs.cameras import depth_to_points, project, unproject
 from geomvs.consistency import (
     DYNAMIC_LEVELS,
+    SAMPLINGS,
     FilteredDepth,
     GeometricConsistency,
     Reprojection,
@@ -575,3 +576,100 @@ def test_opencv_sampling_differs_from_bilinear_only_by_the_rounding():
     assert 0 < gap.max() < 0.05 * depths.max()
     with pytest.raises(ValueError, match="sampling: expected one of bilinear, opencv, got 'nearest'"):
         reproject_depth(*args, sampling="nearest")
+
+
+# --- pixel subsets (mask=) and chunking -----------------------------------------------------------------
+
+_CHECKS = {
+    "geometric": functools.partial(geometric_consistency, pixel_threshold=1.0, depth_threshold=0.01),
+    "filter": functools.partial(filter_depth, min_views=2),
+    "dynamic": functools.partial(dynamic_consistency, min_views=2),
+}
+
+
+def _two_references(dtype=torch.float32):
+    """A batch of two reference views with four sources each, noisy enough to put pixels on both sides."""
+    _, depths, k, e = _scene(6, 24, 32)
+    noisy = _noisy(depths, 0.003).to(dtype)
+    refs, srcs = torch.tensor([0, 3]), torch.tensor([[1, 2, 4, 5], [0, 1, 2, 4]])
+    return noisy[refs], noisy[srcs], k[refs].to(dtype), e[refs].to(dtype), k[srcs].to(dtype), e[srcs].to(dtype)
+
+
+def _assert_same(got, want, where=None):
+    """Fields of two consistency results equal (bool / int exactly), optionally only where `where` (B, H, W)."""
+    for name, a, b in zip(type(want)._fields, got, want):
+        if where is not None:
+            keep = where if a.dim() == 3 else (where[..., None] if a.shape[-1] == 3 else where[:, None])
+            a, b = a[keep.expand_as(a)], b[keep.expand_as(b)]
+        if a.is_floating_point():
+            torch.testing.assert_close(a, b, msg=name)
+        else:
+            assert torch.equal(a, b), name
+
+
+@pytest.mark.parametrize("check", sorted(_CHECKS))
+@pytest.mark.parametrize("sampling", SAMPLINGS)
+def test_mask_checks_only_its_pixels(check, sampling):
+    args = _two_references()
+    mask = torch.rand(2, 24, 32, generator=torch.Generator().manual_seed(1)) < 0.6  # a different subset each
+    full = _CHECKS[check](*args, sampling=sampling)
+    part = _CHECKS[check](*args, sampling=sampling, mask=mask)
+    kept = full.mask if check != "geometric" else full.num_consistent > 0
+    assert kept[mask].any() and not kept[mask].all()
+    _assert_same(part, full, where=mask)
+    # Left out: no agreeing view, so the pixel's own depth and point (its lift along its ray, closed form).
+    out = ~mask
+    counts = part.num_consistent
+    assert (counts[out] == 0).all()
+    if check == "geometric":
+        assert not part.masks[out[:, None].expand_as(part.masks)].any()
+    else:
+        assert not part.mask[out].any()
+    ref_depth, ref_k, ref_e = args[0].double(), args[2].double(), args[3].double()
+    v, u = torch.meshgrid(torch.arange(24.0, dtype=torch.float64), torch.arange(32.0, dtype=torch.float64),
+                          indexing="ij")
+    rays = torch.stack((u, v, torch.ones_like(u)), -1) @ torch.linalg.inv(ref_k).transpose(1, 2)[:, None]
+    cam = rays * ref_depth[..., None]
+    world = (cam - ref_e[:, None, None, :3, 3]) @ ref_e[:, None, :3, :3]  # R^T (X - t), as rows
+    torch.testing.assert_close(part.depth[out], args[0][out], rtol=0, atol=0)
+    torch.testing.assert_close(part.points[out].double(), world[out], rtol=1e-6, atol=1e-4)
+
+
+@pytest.mark.parametrize("check", sorted(_CHECKS))
+def test_chunked_round_trips_equal_one_pass(check, monkeypatch):
+    import geomvs.consistency as consistency
+
+    args = _two_references()
+    mask = torch.rand(2, 24, 32, generator=torch.Generator().manual_seed(2)) < 0.5
+    whole, whole_masked = _CHECKS[check](*args), _CHECKS[check](*args, mask=mask)
+    monkeypatch.setattr(consistency, "_CHUNK_VALUES", 8 * 97)  # 97 pixels a chunk for 2 x 4 views: ragged ends
+    chunked, chunked_masked = _CHECKS[check](*args), _CHECKS[check](*args, mask=mask)
+    _assert_same(chunked, whole)
+    _assert_same(chunked_masked, whole_masked)
+    rep = reproject_depth(*args)
+    monkeypatch.setattr(consistency, "_CHUNK_VALUES", 4 * 50)
+    rep_chunked = reproject_depth(*args)
+    _assert_same(rep_chunked, rep)
+
+
+def test_mask_gradcheck():
+    _, depths, k, e = _scene(3, 6, 8)
+    ref_depth, src_depths, *cameras = _split(_noisy(depths, 0.0005), k, e, 0, [1, 2])
+    mask = torch.ones(1, 6, 8, dtype=torch.bool)
+    mask[0, 1:5:2] = False
+
+    def dynamic(ref, src):  # the cameras' gradients take the unmasked path's code (test_gradcheck)
+        out = dynamic_consistency(ref, src, *cameras, min_views=1, mask=mask)
+        return out.depth, out.points
+
+    depth_maps = (ref_depth.clone().requires_grad_(True), src_depths.clone().requires_grad_(True))
+    assert dynamic_consistency(*depth_maps, *cameras, min_views=1, mask=mask).num_consistent.sum() >= 10
+    assert torch.autograd.gradcheck(dynamic, depth_maps, eps=1e-6, atol=1e-4)
+
+
+def test_bad_mask_raises():
+    args = _two_references()
+    with pytest.raises(ValueError, match="mask"):
+        dynamic_consistency(*args, mask=torch.ones(2, 24, 31, dtype=torch.bool))
+    with pytest.raises(ValueError, match="mask: expected a bool tensor"):
+        filter_depth(*args, mask=torch.ones(2, 24, 32))

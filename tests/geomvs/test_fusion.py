@@ -168,6 +168,32 @@ def test_masks_follow_the_consistency_functions():
                 np.testing.assert_array_equal(f.mask, (expected & photo).numpy())
 
 
+@pytest.mark.parametrize("method", ["geometric", "dynamic"])
+def test_confident_only_and_missing_depths_change_no_point(method):
+    depths, images, k, e = _room(5, 20, 24)
+    gen = torch.Generator().manual_seed(3)
+    noisy = depths * (1 + 0.003 * torch.randn(depths.shape, generator=gen, dtype=torch.float64))
+    noisy[:, 5:9, 3:11] = 0  # holes: pixels without a depth are left out of the check automatically
+    confidence = torch.rand(depths.shape, generator=gen, dtype=torch.float64)
+    pairs = [(2, [1, 3, 0]), (0, [1, 2, 3, 4])]
+    options = dict(method=method, conf_threshold=0.4, min_views=2, progress=False)
+    load = lambda i: FusionView(noisy[i], k[i], e[i], images[i], confidence[i])  # noqa: E731
+    every = list(iter_fused_views(load, pairs, **options))
+    confident = list(iter_fused_views(load, pairs, confident_only=True, **options))
+    check = filter_depth if method == "geometric" else dynamic_consistency
+    for (ref, srcs), a, b in zip(pairs, every, confident, strict=True):
+        unmasked = check(noisy[ref][None], noisy[srcs][None], k[ref][None], e[ref][None], k[srcs][None],
+                         e[srcs][None], min_views=2).mask[0].numpy()
+        np.testing.assert_array_equal(a.geo_mask, unmasked)  # the automatic subset changes no mask
+        assert a.mask.any() and (a.geo_mask & ~a.photo_mask).any()
+        np.testing.assert_array_equal(b.geo_mask, a.geo_mask & a.photo_mask)
+        for field in ("points", "colors", "mask", "photo_mask"):
+            np.testing.assert_array_equal(getattr(b, field), getattr(a, field), err_msg=field)
+    clouds = [fuse_views(load, pairs, **options), fuse_views(load, pairs, confident_only=False, **options)]
+    for field in FusedCloud._fields:
+        np.testing.assert_array_equal(getattr(clouds[0], field), getattr(clouds[1], field), err_msg=field)
+
+
 def test_loader_streams_and_matches_in_memory():
     depths, images, k, e = _room(6, 16, 20)
     pairs = [(i, [(i + 1) % 6, (i + 2) % 6, (i + 5) % 6]) for i in range(6)]
