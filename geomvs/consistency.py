@@ -4,7 +4,10 @@ A reference pixel ``(u, v)`` with depth ``d`` is lifted to 3D and projected into
 ``(x, y)``; the source depth there (bilinear, pixel centres at integers) is lifted back to 3D and
 projected into the reference view at ``(x', y')`` with depth ``d'``. The source agrees with the
 reference when ``|(x', y') - (u, v)|`` and ``|d' - d| / d`` are small. Every function here is
-vectorised over the ``S`` source views of a reference view.
+vectorised over the ``S`` source views of a reference view. The consistency checks take ``mask=`` to check
+only some reference pixels (fusion passes the photometric mask: the others can give no point), and the
+round trip runs over the pixels in chunks, so its temporaries stay bounded on large images; neither changes
+a value at a checked pixel.
 
 Two ways to sample the source depth at ``(x, y)`` (``sampling=``):
 
