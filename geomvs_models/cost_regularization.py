@@ -26,7 +26,7 @@ class ConvBnReLU3d(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """``relu(bn(conv(x)))``: `(B, in_channels, D, H, W)` to `(B, out_channels, D', H', W')`."""
         # In place: BatchNorm's backward needs its input, not its output, so this saves a volume.
-        return self.bn(self.conv(x)).relu_()
+        return _batch_norm(self.bn, self.conv(x)).relu_()
 
 
 class DeconvBnReLU3d(nn.Module):
@@ -42,7 +42,31 @@ class DeconvBnReLU3d(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """``relu(bn(deconv(x)))``: `(B, in_channels, D, H, W)` to `(B, out_channels, 2D, 2H, 2W)`."""
         # In place: BatchNorm's backward needs its input, not its output, so this saves a volume.
-        return self.bn(self.conv(x)).relu_()
+        return _batch_norm(self.bn, self.conv(x)).relu_()
+
+
+def _batch_norm(bn: nn.BatchNorm3d, volume: torch.Tensor) -> torch.Tensor:
+    """``bn(volume)``; in place on CPU where it normalises with its running statistics and no graph records it.
+
+    The same kernel writing into its input (it maps each value on its own), so the same floats, and the
+    convolution's output and the normalised one are not both alive: one volume fewer at the peak.
+    """
+    recorded = torch.is_grad_enabled() and (volume.requires_grad or any(p.requires_grad for p in bn.parameters()))
+    # CPU only (on CUDA ``bn`` runs cuDNN's kernel, whose floats this one need not reproduce), and in the
+    # statistics' type (a reduced-precision volume under autocast goes through ``bn``'s mixed-type kernel).
+    if (
+        bn.training
+        or bn.running_mean is None
+        or recorded
+        or volume.device.type != "cpu"
+        or volume.dtype != bn.running_mean.dtype
+    ):
+        return bn(volume)
+    torch.ops.aten.native_batch_norm.out(
+        volume, bn.weight, bn.bias, bn.running_mean, bn.running_var, False, 0.0, bn.eps,
+        out=volume, save_mean=volume.new_empty(0), save_invstd=volume.new_empty(0),
+    )
+    return volume
 
 
 class CostRegNet(nn.Module):
@@ -77,10 +101,23 @@ class CostRegNet(nn.Module):
         conv2 = self.conv2(self.conv1(conv0))
         conv4 = self.conv4(self.conv3(conv2))
         x = self.conv6(self.conv5(conv4))
-        x = conv4 + self.conv7(x)
-        x = conv2 + self.conv9(x)
-        x = conv0 + self.conv11(x)
+        # Each skip is dropped once added, so (without a graph holding it) the finest one, a volume of the
+        # input's size x base_channels, is freed before the probability conv.
+        x, conv4 = _add_skip(self.conv7(x), conv4), None
+        x, conv2 = _add_skip(self.conv9(x), conv2), None
+        x, conv0 = _add_skip(self.conv11(x), conv0), None
         return self.prob(x)
+
+
+def _add_skip(upsampled: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
+    """``skip + upsampled``, into ``upsampled`` where no graph records it (one volume fewer allocated).
+
+    The same floats either way (addition commutes). With a graph it is out of place: ``upsampled`` is the
+    in-place ReLU's output, which its backward reads.
+    """
+    if upsampled.requires_grad or skip.requires_grad:
+        return skip + upsampled
+    return upsampled.add_(skip)
 
 
 class PixelwiseNet(nn.Module):

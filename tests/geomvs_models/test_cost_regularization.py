@@ -37,3 +37,42 @@ def _plain(block, x):
 def _plain_transposed(block, x):
     conv = block.conv
     return block.bn(F.conv_transpose3d(x, conv.weight, None, conv.stride, conv.padding, conv.output_padding)).relu_()
+
+
+def _random_statistics(net):
+    gen = torch.Generator().manual_seed(5)
+    for module in net.modules():
+        if isinstance(module, torch.nn.BatchNorm3d):
+            module.running_mean.copy_(torch.randn(module.num_features, generator=gen) * 0.1)
+            module.running_var.copy_(torch.rand(module.num_features, generator=gen) + 0.5)
+            module.weight.data.copy_(torch.randn(module.num_features, generator=gen))
+            module.bias.data.copy_(torch.randn(module.num_features, generator=gen) * 0.1)
+
+
+def test_inference_in_place_equals_the_graph_recording_forward():
+    """Without a graph the skips are added and the BatchNorms applied in place: the same logits, bit for bit."""
+    torch.manual_seed(0)
+    net = CostRegNet(1, 8).eval()
+    _random_statistics(net)
+    volume = torch.randn(2, 1, 16, 24, 32)
+    with torch.no_grad():
+        in_place = net(volume)
+    with torch.inference_mode():
+        assert torch.equal(net(volume), in_place)
+    recorded = net(volume)  # parameters require grad: out of place
+    assert recorded.requires_grad
+    assert torch.equal(recorded.detach(), in_place)
+
+
+def test_training_backward_through_the_skips():
+    """Train mode and eval mode with grad keep the out-of-place graph: backward runs, every parameter gets a grad."""
+    torch.manual_seed(0)
+    net = CostRegNet(1, 4)
+    volume = torch.randn(1, 1, 8, 16, 16, requires_grad=True)
+    for mode in (net.train, net.eval):
+        mode()
+        net.zero_grad()
+        net(volume).square().sum().backward()
+        assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in net.parameters())
+        assert volume.grad is not None
+
