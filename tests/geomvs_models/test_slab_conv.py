@@ -1,4 +1,6 @@
-"""conv3d_slabs / conv_transpose3d_slabs: convolutions over slabs of output depth and rows, against F.conv3d."""
+"""conv3d_slabs / conv_transpose3d_slabs: convolutions over slabs of the output, against F.conv3d."""
+
+import itertools
 
 import pytest
 import torch
@@ -6,7 +8,14 @@ import torch.nn.functional as F
 from torch import nn
 from torch.autograd import gradcheck
 
-from geomvs_models.slab_conv import SlabConv3d, SlabConvTranspose3d, conv3d_slabs, conv_transpose3d_slabs
+from geomvs_models.slab_conv import (
+    SlabConv3d,
+    SlabConvTranspose3d,
+    _conv3d_by_slabs,
+    _conv_transpose3d_by_slabs,
+    conv3d_slabs,
+    conv_transpose3d_slabs,
+)
 
 
 def _column_bytes_of_rows(rows, batch, in_channels, width, kernel=3, itemsize=4):
@@ -62,14 +71,87 @@ def test_a_small_enough_convolution_is_one_call(conv_calls):
     assert len(calls) == 1 and torch.equal(out, F.conv3d(volume, weight, padding=1))
 
 
-def test_onednn_convolutions_are_not_cut(conv_calls):
-    # batch x channels x depth x height above PyTorch's threshold (20480): oneDNN, whose workspace is small
-    volume, weight = torch.rand(1, 8, 32, 96, 8), torch.rand(1, 8, 3, 3, 3)
-    if torch.backends.mkldnn.is_available():
-        calls = conv_calls("conv3d")
-        out = conv3d_slabs(volume, weight, padding=1, max_column_bytes=1)
-        assert len(calls) == 1
-        assert torch.equal(out, F.conv3d(volume, weight, padding=1))
+@pytest.mark.skipif(not torch.backends.mkldnn.is_available(), reason="oneDNN")
+@pytest.mark.parametrize(
+    "in_channels,out_channels,size,stride,padding,columns",
+    [
+        (8, 1, (8, 384, 24), 1, 1, 7),  # the probability conv (batch x channels x depth x height above 20480)
+        (8, 16, (8, 384, 24), 2, 1, 5),  # a strided one
+        (16, 8, (48, 32, 20), 1, 0, 3),  # the view-weight net's 1x1x1
+    ],
+)
+def test_onednn_convolutions_are_cut_into_columns_bit_for_bit(
+    conv_calls, in_channels, out_channels, size, stride, padding, columns
+):
+    gen = torch.Generator().manual_seed(6)
+    volume = torch.randn(1, in_channels, *size, generator=gen)
+    weight = torch.randn(out_channels, in_channels, *(3 if padding else 1,) * 3, generator=gen)
+    expected = F.conv3d(volume, weight, None, stride, padding)
+    depth, height, width = expected.shape[2:]
+    column_bytes = (in_channels * size[0] * size[1] * stride + out_channels * depth * height) * 4
+    calls = conv_calls("conv3d")
+    got = conv3d_slabs(volume, weight, stride=stride, padding=padding, max_reorder_bytes=columns * column_bytes)
+    assert torch.equal(got, expected)
+    # every slab keeps the depths and rows (so runs on oneDNN too) and reads its columns and the halo
+    assert len(calls) == -(-width // columns) > 1
+    assert all(call[2:4] == volume.shape[2:4] and call[4] <= (columns - 1) * stride + 3 for call in calls)
+
+
+@pytest.mark.skipif(not torch.backends.mkldnn.is_available(), reason="oneDNN")
+@pytest.mark.parametrize("columns", [1, 7, 16, 21])
+def test_onednn_transposed_convolutions_are_cut_into_columns_bit_for_bit(conv_calls, columns):
+    # CostRegNet's stage-2 conv11 (oneDNN's strided deconvolution), fewer rows and columns
+    gen = torch.Generator().manual_seed(7)
+    volume = torch.randn(1, 16, 16, 96, 20, generator=gen)
+    weight = torch.randn(16, 8, 3, 3, 3, generator=gen)
+    expected = F.conv_transpose3d(volume, weight, None, 2, 1, 1)
+    column_bytes = (16 * 16 * 96 / 2 + 8 * 32 * 192) * 4
+    calls = conv_calls("conv_transpose3d")
+    got = conv_transpose3d_slabs(volume, weight, stride=2, padding=1, output_padding=1,
+                                 max_reorder_bytes=columns * column_bytes)
+    assert torch.equal(got, expected)
+    assert len(calls) == -(-40 // columns) > 1
+    assert all(call[2:4] == volume.shape[2:4] for call in calls)
+
+
+@pytest.mark.parametrize("slab", [(2, 5, 3), (4, 9, 1), (1, 2, 7)])
+@pytest.mark.parametrize("stride", [1, 2])
+def test_slabs_of_every_dimension_equal_conv3d(slab, stride):
+    """Slabs cut along any of depth, rows and columns (columns: oneDNN's; in float64, the unfolding kernel)."""
+    gen = torch.Generator().manual_seed(8)
+    volume = torch.randn(1, 3, 4, 9, 7, generator=gen, dtype=torch.float64)
+    weight = torch.randn(2, 3, 3, 3, 3, generator=gen, dtype=torch.float64)
+    bias = torch.randn(2, generator=gen, dtype=torch.float64)
+    expected = F.conv3d(volume, weight, bias, stride, 1)
+    got = _conv3d_by_slabs(volume, weight, bias, (stride,) * 3, (1, 1, 1), slab)
+    torch.testing.assert_close(got, expected, rtol=1e-13, atol=1e-13)
+
+
+def test_transposed_slabs_of_every_shape_equal_conv_transpose3d():
+    """Every slab shape, for kernels, strides, paddings and output paddings (a naive reference: the whole op)."""
+    gen = torch.Generator().manual_seed(9)
+    volume = torch.randn(1, 2, 3, 4, 5, generator=gen, dtype=torch.float64)
+    for kernel, stride, padding, output_padding in itertools.product((1, 2, 3), (1, 2, 3), (0, 1, 2), (0, 1, 2)):
+        if output_padding >= stride or padding >= kernel:
+            continue
+        weight = torch.randn(2, 3, kernel, kernel, kernel, generator=gen, dtype=torch.float64)
+        expected = F.conv_transpose3d(volume, weight, None, stride, padding, output_padding)
+        for slab in itertools.product(*(sorted({1, 2, n // 2 or 1, n - 1 or 1}) for n in expected.shape[2:])):
+            got = _conv_transpose3d_by_slabs(
+                volume, weight, (stride,) * 3, (padding,) * 3, (output_padding,) * 3, slab
+            )
+            torch.testing.assert_close(got, expected, rtol=1e-13, atol=1e-13)
+
+
+def test_column_slabs_gradcheck():
+    gen = torch.Generator().manual_seed(10)
+    volume = torch.randn(1, 2, 3, 4, 5, generator=gen, dtype=torch.float64, requires_grad=True)
+    weight = torch.randn(2, 2, 3, 3, 3, generator=gen, dtype=torch.float64, requires_grad=True)
+    bias = torch.randn(2, generator=gen, dtype=torch.float64, requires_grad=True)
+    assert gradcheck(lambda v, w, b: _conv3d_by_slabs(v, w, b, (1, 1, 2), (1, 1, 1), (3, 4, 1)), (volume, weight, bias))
+    assert gradcheck(
+        lambda v, w: _conv_transpose3d_by_slabs(v, w, (2, 2, 2), (1, 1, 1), (1, 1, 1), (6, 8, 3)), (volume, weight)
+    )
 
 
 def test_backward_matches_conv3d():
