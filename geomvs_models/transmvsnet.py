@@ -277,7 +277,7 @@ class TransMVSNet(nn.Module):
         config = self.config
 
         # 1-2. features of every view, transformed by the FMT and carried down the pathway.
-        features = self.FMT_with_pathway(*self._features(images))
+        features = list(self.FMT_with_pathway(*self._features(images)))
 
         # The official code takes the base interval from batch element 0 in double precision; a shared
         # range keeps that arithmetic exactly, a per-sample range uses each sample's own interval.
@@ -289,7 +289,9 @@ class TransMVSNet(nn.Module):
         stages = []
         depth, view_weights = None, None
         for index, cameras in enumerate(stage_cameras):
-            stage_features = features[index]
+            # Each stage's features are dropped as its stage starts (the stage holds them till its end), so the
+            # finished stages' are freed before the finer stages' peaks.
+            stage_features, features[index] = features[index], None
             stage_height, stage_width = stage_features.shape[-2:]
             num_depths = config.num_depths[index]
             # 3. hypotheses: uniform at stage 1, then around the previous depth upsampled to the image size
