@@ -422,9 +422,9 @@ def _round_trip(
 def _errors(trip: _RoundTrip, *, depth_scale: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
     """Reprojection distance and ``depth_scale`` times the relative depth difference, ``(B, S, n)`` each.
 
-    They only feed thresholds, so they carry no gradient and are computed in place where possible (several
-    times cheaper than fresh buffers at these sizes). Never NaN: where the round trip is invalid the values
-    are finite garbage or inf.
+    They only feed thresholds, so they carry no gradient and are computed in place where possible (fewer
+    temporaries; no faster, measured). Never NaN: where the round trip is invalid the values are finite
+    garbage or inf.
     """
     back, depth = trip.back.detach(), trip.depth.detach()
     back_z = back[:, :, 2]
@@ -449,6 +449,16 @@ def _world_from_pixels(intrinsics: torch.Tensor, extrinsics: torch.Tensor, dtype
     return torch.linalg.inv(projection_matrix(intrinsics.to(work), extrinsics.to(work)))[:, :3].to(dtype)
 
 
+def _homogeneous(pixels: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+    """``(u d, v d, d)`` `(B, 3, n)` of pixels `(2, n)` at depths `(B, 1, n)`."""
+    return torch.cat((pixels[None] * depth, depth), dim=1)
+
+
+def _to_world(world_from_pix: torch.Tensor, homogeneous: torch.Tensor) -> torch.Tensor:
+    """World points `(B, 3, n)` of homogeneous pixels `(B, 3, n)` (one GEMM: unproject without its per-point cost)."""
+    return torch.baddbmm(world_from_pix[:, :, 3:], world_from_pix[:, :, :3].contiguous(), homogeneous)
+
+
 def _averaged(
     trip: _RoundTrip, agree: torch.Tensor, count: torch.Tensor, world_from_pix: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -459,12 +469,9 @@ def _averaged(
     summed = weighted[:, 0]
     for view in range(1, weighted.shape[1]):
         summed = summed + weighted[:, view]  # (B, 3, n)
-    own = torch.cat((trip.pixels[None] * trip.depth, trip.depth), dim=1)
-    mean = (summed + own) / (count[:, None] + 1).to(trip.depth.dtype)  # mean of (x d, y d, d)
-    # The mean homogeneous pixel maps to the mean world point: one GEMM, the same map as
-    # cameras.unproject without its per-point overhead.
-    points = torch.baddbmm(world_from_pix[:, :, 3:], world_from_pix[:, :, :3].contiguous(), mean)
-    return mean[:, 2], points
+    mean = (summed + _homogeneous(trip.pixels, trip.depth)) / (count[:, None] + 1).to(trip.depth.dtype)
+    # The mean homogeneous pixel maps to the mean world point.
+    return mean[:, 2], _to_world(world_from_pix, mean)
 
 
 def _assembled(chunks: list[tuple[_Chunk, tuple[torch.Tensor, ...]]], fills: tuple[torch.Tensor, ...] | None):
@@ -483,22 +490,17 @@ def _assembled(chunks: list[tuple[_Chunk, tuple[torch.Tensor, ...]]], fills: tup
 
 
 def _unchecked(
-    ref_depth: torch.Tensor, world_from_pix: torch.Tensor, count_dtype: torch.dtype, views: int | None = None
-) -> tuple[torch.Tensor, ...]:
-    """What a pixel left out by ``mask`` gets, `(B, ..., H * W)`: no agreeing view, so its own depth and point.
+    ref_depth: torch.Tensor, world_from_pix: torch.Tensor, count_dtype: torch.dtype
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """What a pixel left out by ``mask`` gets: no agreeing view, so its own depth and point.
 
-    The fills, in order: agreement `(B, S, N)` (only with ``views``), count `(B, N)`, mean depth `(B, N)`,
-    mean point `(B, 3, N)`.
+    Returns:
+        The fills of the count `(B, N)` (zero), the mean depth `(B, N)` and the mean point `(B, 3, N)`.
     """
     batch, height, width = ref_depth.shape
     depth = ref_depth.reshape(batch, 1, -1)
-    own = torch.cat((_flat_pixels(height, width, ref_depth)[None] * depth, depth), dim=1)
-    points = torch.baddbmm(world_from_pix[:, :, 3:], world_from_pix[:, :, :3].contiguous(), own)
     count = torch.zeros(batch, height * width, dtype=count_dtype, device=ref_depth.device)
-    fills = (count.bool(), count, depth[:, 0], points)
-    if views is not None:
-        fills = (count[:, None].bool().expand(-1, views, -1), *fills[1:])
-    return fills
+    return count, depth[:, 0], _to_world(world_from_pix, _homogeneous(_flat_pixels(height, width, ref_depth), depth))
 
 
 @full_precision
@@ -619,7 +621,10 @@ def geometric_consistency(
         agree &= chunk.trip.valid
         count = agree.sum(dim=1, dtype=count_dtype)
         chunks.append((chunk, (agree, count, *_averaged(chunk.trip, agree, count, world_from_pix[chunk.batch]))))
-    fills = None if mask is None else _unchecked(ref_depth, world_from_pix, count_dtype, dims["S"])
+    fills = None
+    if mask is not None:  # no view agrees with a pixel left out
+        nothing = torch.zeros(dims["B"], dims["S"], dims["H"] * dims["W"], dtype=torch.bool, device=mask.device)
+        fills = (nothing, *_unchecked(ref_depth, world_from_pix, count_dtype))
     agree, count, mean_depth, points = _assembled(chunks, fills)
     batch, height, width = dims["B"], dims["H"], dims["W"]
     return GeometricConsistency(
@@ -754,7 +759,10 @@ def dynamic_consistency(
         count = at_most  # views passing level 10
         keep |= count >= int(min_views)
         chunks.append((chunk, (keep, count, *_averaged(trip, code < top, count, world_from_pix[chunk.batch]))))
-    fills = None if mask is None else _unchecked(ref_depth, world_from_pix, count_dtype)
+    fills = None
+    if mask is not None:  # a pixel left out is not kept
+        fills = (torch.zeros(batch, height * width, dtype=torch.bool, device=mask.device),
+                 *_unchecked(ref_depth, world_from_pix, count_dtype))
     keep, count, mean_depth, points = _assembled(chunks, fills)
     return FilteredDepth(
         keep.reshape(batch, height, width),
