@@ -82,7 +82,7 @@ def conv3d_slabs(
     """
     stride, padding = _triple(stride), _triple(padding)
     kernel = tuple(weight.shape[2:])
-    out_sizes = [(n + 2 * p - k) // s + 1 for n, p, k, s in zip(volume.shape[2:], padding, kernel, stride)]
+    out_sizes = _conv_sizes(volume.shape[2:], kernel, stride, padding)
     backend = _backend(volume, weight, bias, stride, padding, False, (0, 0, 0))
     batch, itemsize = volume.shape[0], volume.element_size()
     if backend == "unfolds":
@@ -137,10 +137,7 @@ def conv_transpose3d_slabs(
     """
     stride, padding, output_padding = _triple(stride), _triple(padding), _triple(output_padding)
     kernel = tuple(weight.shape[2:])
-    out_sizes = [
-        (n - 1) * s - 2 * p + k + op
-        for n, s, p, k, op in zip(volume.shape[2:], stride, padding, kernel, output_padding)
-    ]
+    out_sizes = _transposed_sizes(volume.shape[2:], kernel, stride, padding, output_padding)
     backend = _backend(volume, weight, None, stride, padding, True, output_padding)
     batch, itemsize = volume.shape[0], volume.element_size()
     if backend == "unfolds":
@@ -192,6 +189,16 @@ class SlabConvTranspose3d(nn.ConvTranspose3d):
         )
 
 
+def _conv_sizes(sizes, kernel, stride, padding) -> list[int]:
+    """A convolution's output depth, height, width."""
+    return [(n + 2 * p - k) // s + 1 for n, p, k, s in zip(sizes, padding, kernel, stride)]
+
+
+def _transposed_sizes(sizes, kernel, stride, padding, output_padding) -> list[int]:
+    """A transposed convolution's output depth, height, width."""
+    return [(n - 1) * s - 2 * p + k + op for n, s, p, k, op in zip(sizes, stride, padding, kernel, output_padding)]
+
+
 def _conv3d_by_slabs(
     volume: torch.Tensor,
     weight: torch.Tensor,
@@ -202,7 +209,7 @@ def _conv3d_by_slabs(
 ) -> torch.Tensor:
     """``F.conv3d(volume, weight, bias, stride, padding)`` over output slabs of ``slab`` depths, rows, columns."""
     kernel = weight.shape[2:]
-    out_sizes = [(n + 2 * p - k) // s + 1 for n, p, k, s in zip(volume.shape[2:], padding, kernel, stride)]
+    out_sizes = _conv_sizes(volume.shape[2:], kernel, stride, padding)
 
     def convolve(first: _Triple, last: _Triple) -> torch.Tensor:
         piece, pads, conv_padding = volume, [0] * 6, list(padding)
@@ -229,10 +236,7 @@ def _conv_transpose3d_by_slabs(
 ) -> torch.Tensor:
     """``F.conv_transpose3d(volume, weight, None, stride, padding, output_padding)`` over output slabs."""
     kernel = weight.shape[2:]
-    out_sizes = [
-        (n - 1) * s - 2 * p + k + op
-        for n, s, p, k, op in zip(volume.shape[2:], stride, padding, kernel, output_padding)
-    ]
+    out_sizes = _transposed_sizes(volume.shape[2:], kernel, stride, padding, output_padding)
 
     def reads(dim: int, first: int, last: int) -> tuple[int, int]:
         """Inputs [start, stop) whose transposed convolution, padded as the whole, covers outputs [first, last).
