@@ -11,7 +11,10 @@ How it runs fast without a custom kernel: the input is laid out once as a table 
 ``(H + 4) * (W + 4) x C`` (channels last, a zero border of 2). One ``F.embedding_bag`` call per chunk
 of output rows gathers the 4 bilinear corners of every (pixel, tap) and sums them with their
 bilinear-times-mask weights (``per_sample_weights``), so the interpolated, modulated columns
-``(pixels, K * C)`` come out in one pass; one GEMM with the ``(O, K * C)`` kernel finishes the chunk.
+``(pixels, K * C)`` come out in one pass; one GEMM with the ``(O, K * C)`` kernel finishes the chunk,
+writing its pixel rows of the output. Everything is pixel-major: channels-last inputs, offsets and masks
+(what a channels-last network hands over) are read in place, and the output is channels last where the
+input is, as ``F.conv2d``'s is; planar tensors cost one transposing copy each way.
 Corner positions are computed exactly as torchvision does (no normalised ``grid_sample`` coordinates, so
 integer sample positions stay integer and the offset gradient there is the same one-sided difference).
 Chunks bound the temporaries; the backward pass recomputes each chunk instead of storing the columns.
@@ -81,24 +84,23 @@ def _padded_table(input: torch.Tensor) -> torch.Tensor:
 
 
 def _tap_origins(layout: _Layout, dtype: torch.dtype, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
-    """Undeformed sample positions in input pixels: y `(K, Ho, 1)` and x `(K, 1, Wo)`."""
+    """Undeformed sample positions in input pixels: y `(Ho, 1, K)` and x `(1, Wo, K)`."""
     (sh, sw), (ph, pw), (dh, dw), (kh, kw) = layout.stride, layout.padding, layout.dilation, layout.kernel
     out_h, out_w = layout.out_size
     tap_i = torch.arange(kh, dtype=dtype, device=device).repeat_interleave(kw) * dh
     tap_j = torch.arange(kw, dtype=dtype, device=device).repeat(kh) * dw
     out_y = torch.arange(out_h, dtype=dtype, device=device) * sh - ph
     out_x = torch.arange(out_w, dtype=dtype, device=device) * sw - pw
-    return (tap_i[:, None] + out_y)[:, :, None], (tap_j[:, None] + out_x)[:, None, :]
+    return (out_y[:, None] + tap_i)[:, None, :], (out_x[:, None] + tap_j)[None]
 
 
 class _Sampler(NamedTuple):
     """Per-call constants of ``_corners``."""
 
-    origin_y: torch.Tensor  # (K, Ho, 1)
-    origin_x: torch.Tensor  # (K, 1, Wo)
-    upper: torch.Tensor  # (1, 2, 1, 1): H, W: the largest top-left corner kept (a wholly outside one)
-    lower: torch.Tensor  # (1, 2, 1, 1): -2, -2
-    steps: torch.Tensor  # (1, 4, 1): table rows of the 4 corners from the top-left, border included
+    origin_y: torch.Tensor  # (Ho, 1, K)
+    origin_x: torch.Tensor  # (1, Wo, K)
+    upper: tuple[int, int]  # H, W: the largest top-left corner kept (a wholly outside one)
+    steps: torch.Tensor  # (4,): table rows of the 4 corners from the top-left, border included
     table_w: int
 
 
@@ -109,9 +111,8 @@ def _sampler(layout: _Layout, in_size: tuple[int, int], dtype, index_dtype, devi
     steps = [shift, shift + 1, shift + table_w, shift + table_w + 1]
     return _Sampler(
         *_tap_origins(layout, dtype, device),
-        upper=torch.tensor([height, width], dtype=dtype, device=device).view(1, 2, 1, 1),
-        lower=torch.full((1, 2, 1, 1), -_BORDER, dtype=dtype, device=device),
-        steps=torch.tensor(steps, dtype=index_dtype, device=device).view(1, 4, 1),
+        upper=(height, width),
+        steps=torch.tensor(steps, dtype=index_dtype, device=device),
         table_w=table_w,
     )
 
@@ -121,9 +122,11 @@ def _corners(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Table rows and weights of the 4 bilinear corners of every (pixel, tap) of one chunk.
 
+    Everything is pixel-major, (row, column, tap), the order of the bags, so no transpose is needed.
+
     Args:
-        offset: shape `(K, 2, R, Wo)`: (dy, dx) per tap of the chunk's R output rows.
-        mask: shape `(K, R, Wo)`: their modulation.
+        offset: shape `(R, Wo, K, 2)`: (dy, dx) per tap of the chunk's R output rows (any strides).
+        mask: shape `(R, Wo, K)`: their modulation.
         rows: the chunk's output rows.
         sampler: per-call constants; ``sampler.steps.dtype`` is the index dtype.
 
@@ -131,23 +134,20 @@ def _corners(
         index `(R * Wo * K, 4)` and weight `(R * Wo * K, 4)`: one bag per (pixel, tap) in that order,
         corners top-left, top-right, bottom-left, bottom-right. Differentiable in offset and mask.
     """
-    taps, _, count, out_w = offset.shape
-    origin = torch.stack(
-        [sampler.origin_y[:, rows].expand(taps, count, out_w), sampler.origin_x.expand(taps, count, out_w)], 1
-    )
-    position = offset + origin
-    corner = position.detach().floor()
-    frac = position - corner  # (K, 2, R, Wo), y then x
+    height, width = sampler.upper
+    position_y = offset[..., 0] + sampler.origin_y[rows]  # (R, Wo, K)
+    position_x = offset[..., 1] + sampler.origin_x
+    corner_y, corner_x = position_y.detach().floor(), position_x.detach().floor()
+    frac_y, frac_x = position_y - corner_y, position_x - corner_x
     # Clamping to [-2, H] keeps both corners of a wholly outside sample inside the zero border.
-    corner = torch.clamp(corner, sampler.lower, sampler.upper).to(sampler.steps.dtype)
-    top_left = torch.add(corner[:, 1], corner[:, 0], alpha=sampler.table_w).reshape(taps, 1, -1)
-    index = top_left + sampler.steps  # (K, 4, R*Wo): planar, so the arithmetic vectorises
-    lerp = torch.stack([1 - frac, frac], 2)  # (K, 2 (y, x), 2 (low, high), R, Wo)
-    weight_y = lerp[:, 0] * mask[:, None]
-    weight = (weight_y[:, :, None] * lerp[:, 1, None]).reshape(taps * 4, -1)
-    # One 2-D transpose each puts the corners of a bag next to each other.
-    index = index.view(taps * 4, -1).t().contiguous().view(-1, 4)
-    weight = weight.t().contiguous().view(-1, 4)
+    index_dtype = sampler.steps.dtype
+    corner_y = corner_y.clamp_(-_BORDER, height).to(index_dtype)
+    corner_x = corner_x.clamp_(-_BORDER, width).to(index_dtype)
+    top_left = torch.add(corner_x, corner_y, alpha=sampler.table_w)
+    index = (top_left[..., None] + sampler.steps).view(-1, 4)
+    weight_y = ((1 - frac_y) * mask, frac_y * mask)
+    weight_x = (1 - frac_x, frac_x)
+    weight = torch.stack([wy * wx for wy in weight_y for wx in weight_x], -1).view(-1, 4)
     return index, weight
 
 
@@ -162,6 +162,23 @@ def _position_dtype(dtype: torch.dtype) -> torch.dtype:
     return torch.promote_types(dtype, torch.float32)
 
 
+def _is_channels_last(tensor: torch.Tensor) -> bool:
+    """Whether ``tensor`` `(B, C, H, W)` is laid out channels last (PyTorch's choice for a conv's output)."""
+    return tensor.is_contiguous(memory_format=torch.channels_last) and not tensor.is_contiguous()
+
+
+def _pixel_major(tensor: torch.Tensor) -> torch.Tensor:
+    """`(B, C, H, W)` -> `(B, H, W, C)`: a view where channels are already innermost (channels last), else a copy."""
+    rows = tensor.permute(0, 2, 3, 1)
+    return rows if rows.stride(-1) == 1 else rows.contiguous()
+
+
+def _in_layout_of(rows: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """Pixel rows `(B, H, W, C)` as `(B, C, H, W)` in ``like``'s memory format (a view where channels last)."""
+    planes = rows.permute(0, 3, 1, 2)
+    return planes.contiguous(memory_format=torch.channels_last if _is_channels_last(like) else torch.contiguous_format)
+
+
 def _forward(input, offset, mask, weight, bias, layout: _Layout) -> torch.Tensor:
     batch, channels, height, width = input.shape
     out_ch = weight.shape[0]
@@ -169,24 +186,24 @@ def _forward(input, offset, mask, weight, bias, layout: _Layout) -> torch.Tensor
     out_h, out_w = layout.out_size
     pos_dtype = _position_dtype(offset.dtype)
     table = _padded_table(input)
-    kernel_t = weight.permute(2, 3, 1, 0).reshape(taps * channels, out_ch)
-    offset = offset.view(batch, taps, 2, out_h, out_w)
+    # (K * C, O) as the transpose of a contiguous (O, K * C): BLAS multiplies by it up to 2x faster for few
+    # outputs (O = 8: 0.6 ms against 1.4 ms a 7040-pixel chunk; the same for O = 32).
+    kernel_t = weight.permute(0, 2, 3, 1).reshape(out_ch, taps * channels).t()
+    offset = _pixel_major(offset).unflatten(-1, (taps, 2))  # (B, Ho, Wo, K, 2)
+    mask = _pixel_major(mask)
     # int32 indices make embedding_bag faster; int64 only for tables past 2**31 rows.
     fits_int32 = (height + 2 * _BORDER) * (width + 2 * _BORDER) < 2**31
     index_dtype = torch.int32 if fits_int32 else torch.int64
     sampler = _sampler(layout, (height, width), pos_dtype, index_dtype, input.device)
-    out = input.new_empty(batch, out_ch, out_h * out_w)
+    # Pixel rows (B, Ho * Wo, O): each chunk's GEMM writes its contiguous slice, channels last.
+    out = input.new_empty(batch, out_h * out_w, out_ch)
     for b, rows in _chunks(batch, out_h, layout.chunk_rows):
-        index, sample_weight = _corners(
-            offset[b, :, :, rows].to(pos_dtype), mask[b, :, rows].to(pos_dtype), rows, sampler
-        )
+        index, sample_weight = _corners(offset[b, rows].to(pos_dtype), mask[b, rows].to(pos_dtype), rows, sampler)
         columns = F.embedding_bag(index, table[b], mode="sum", per_sample_weights=sample_weight.to(table.dtype))
-        # (pixels, O) then one transposing copy: faster than a GEMM writing the strided (O, pixels) slice.
-        out[b, :, rows.start * out_w : rows.stop * out_w] = torch.mm(columns.view(-1, taps * channels), kernel_t).t()
-    out = out.view(batch, out_ch, out_h, out_w)
+        torch.mm(columns.view(-1, taps * channels), kernel_t, out=out[b, rows.start * out_w : rows.stop * out_w])
     if bias is not None:
-        out.add_(bias.view(1, -1, 1, 1))
-    return out
+        out.add_(bias)
+    return _in_layout_of(out.view(batch, out_h, out_w, out_ch), input)
 
 
 class _ModulatedDeformConv2d(torch.autograd.Function):
@@ -214,20 +231,21 @@ class _ModulatedDeformConv2d(torch.autograd.Function):
 
         table = _padded_table(input)
         kernel = weight.permute(0, 2, 3, 1).reshape(out_ch, taps * channels)
-        grad_out = grad_out.reshape(batch, out_ch, out_h * out_w)
-        offset5 = offset.view(batch, taps, 2, out_h, out_w)
+        grad_rows = _pixel_major(grad_out).reshape(batch, out_h * out_w, out_ch)
+        offset = _pixel_major(offset).unflatten(-1, (taps, 2))  # (B, Ho, Wo, K, 2)
+        mask = _pixel_major(mask)
         grad_table = torch.zeros_like(table) if need_input else None
         grad_kernel = torch.zeros_like(kernel) if need_weight else None
-        grad_offset = offset.new_zeros(offset5.shape) if need_offset else None
-        grad_mask = mask.new_zeros(mask.shape) if need_mask else None
+        grad_offset = torch.zeros_like(offset, memory_format=torch.contiguous_format) if need_offset else None
+        grad_mask = torch.zeros_like(mask, memory_format=torch.contiguous_format) if need_mask else None
 
         # int64 indices: index_add_ is 2x faster with them than with int32.
         sampler = _sampler(layout, (height, width), pos_dtype, torch.int64, input.device)
         for b, rows in _chunks(batch, out_h, layout.chunk_rows):
-            grad_chunk = grad_out[b, :, rows.start * out_w : rows.stop * out_w]  # (O, R*Wo)
+            grad_chunk = grad_rows[b, rows.start * out_w : rows.stop * out_w]  # (R*Wo, O)
             leaves = [
-                offset5[b, :, :, rows].detach().to(pos_dtype).requires_grad_(need_offset),
-                mask[b, :, rows].detach().to(pos_dtype).requires_grad_(need_mask),
+                offset[b, rows].detach().to(pos_dtype).requires_grad_(need_offset),
+                mask[b, rows].detach().to(pos_dtype).requires_grad_(need_mask),
             ]
             with torch.set_grad_enabled(need_geometry):
                 index, sample_weight = _corners(*leaves, rows, sampler)
@@ -236,18 +254,18 @@ class _ModulatedDeformConv2d(torch.autograd.Function):
                 if need_weight or need_geometry:
                     columns = F.embedding_bag(index, table[b], mode="sum", per_sample_weights=sample_weight)
             if need_weight:
-                grad_kernel.addmm_(grad_chunk, columns.detach().view(-1, taps * channels))
+                grad_kernel.addmm_(grad_chunk.t(), columns.detach().view(-1, taps * channels))
             if not (need_input or need_geometry):
                 continue
-            grad_columns = torch.mm(grad_chunk.t(), kernel).view(-1, channels)  # (R*Wo*K, C)
+            grad_columns = torch.mm(grad_chunk, kernel).view(-1, channels)  # (R*Wo*K, C)
             if need_geometry:
                 # Through embedding_bag's per-sample-weight gradient and the bilinear weights.
                 wanted = [leaf for leaf in leaves if leaf.requires_grad]
                 grads = iter(torch.autograd.grad(columns, wanted, grad_columns))
                 if need_offset:
-                    grad_offset[b, :, :, rows] = next(grads)
+                    grad_offset[b, rows] = next(grads)
                 if need_mask:
-                    grad_mask[b, :, rows] = next(grads)
+                    grad_mask[b, rows] = next(grads)
             if need_input:
                 # The transpose of the gather. (embedding_bag's own table gradient would be dense and
                 # table-sized per chunk, and sorts its indices: slower.)
@@ -259,13 +277,16 @@ class _ModulatedDeformConv2d(torch.autograd.Function):
         if need_input:
             b = _BORDER
             interior = grad_table.view(batch, height + 2 * b, width + 2 * b, channels)[:, b:-b, b:-b]
-            grad_input = interior.permute(0, 3, 1, 2).contiguous()
+            grad_input = _in_layout_of(interior, input)
         if need_weight:
             grad_weight = grad_kernel.view(out_ch, *layout.kernel, channels).permute(0, 3, 1, 2).contiguous()
         if need_bias and ctx.has_bias:
-            grad_bias = grad_out.sum((0, 2))
+            grad_bias = grad_rows.sum((0, 1))
+        # Pixel-major buffers seen as (B, 2K, Ho, Wo) / (B, K, Ho, Wo): autograd takes any strides.
         if need_offset:
-            grad_offset = grad_offset.view(offset.shape)
+            grad_offset = grad_offset.flatten(-2).permute(0, 3, 1, 2)
+        if need_mask:
+            grad_mask = grad_mask.permute(0, 3, 1, 2)
         return grad_input, grad_offset, grad_mask, grad_weight, grad_bias, None
 
 
@@ -361,10 +382,10 @@ def modulated_deform_conv2d(
             raise ValueError(
                 f"{name}: expected {input.dtype} on {input.device} like input, got {tensor.dtype} on {tensor.device}"
             )
-    if offset.numel():
-        low, high = torch.aminmax(offset)  # one pass; isfinite() would take four
-        if not bool(torch.isfinite(low) & torch.isfinite(high)):
-            check_finite("offset", offset)
+    # One pass over any strides (aminmax copies a channels-last slice first): a NaN or inf makes the sum
+    # non-finite; so may an overflow, which the exact check then clears.
+    if not bool(torch.isfinite(offset.sum())):
+        check_finite("offset", offset)
     if chunk_rows is None:
         chunk_rows = max(1, _CHUNK_ELEMENTS // (out_w * kh * kw * input.shape[1]))
     elif not isinstance(chunk_rows, int) or chunk_rows < 1:
@@ -374,8 +395,7 @@ def modulated_deform_conv2d(
         if fused is not None:
             return fused(input, offset, weight, bias, stride=stride, padding=padding, dilation=dilation, mask=mask)
     layout = _Layout(stride, padding, dilation, (kh, kw), (out_h, out_w), chunk_rows)
-    # The kernels index flat memory: any strides in (a permuted or channels-last tensor), contiguous ones out.
-    input, offset, mask, weight = input.contiguous(), offset.contiguous(), mask.contiguous(), weight.contiguous()
+    # Any strides in; the output is channels last where the input is (like a convolution's), else contiguous.
     return _ModulatedDeformConv2d.apply(input, offset, mask, weight, bias, layout)
 
 

@@ -116,8 +116,15 @@ class FeatureNet(nn.Module):
         # 1. Encoder at 1, 1/2 and 1/4 resolution. The images are measurements, read in float32 whatever the
         # autocast: k / 255 does not fit bfloat16's 8 bits, and that rounding alone moves the finest features
         # by 7 % (relative L2, shipped weights); the first block's output takes the caller's precision.
+        # Without a graph the whole net runs channels last: oneDNN's convolutions take it without reordering
+        # (about 2x faster here than planar tensors, 3-7x for the narrow ones) and the deformable convolutions
+        # gather pixel rows. A recorded graph stays planar: channels-last BatchNorm sums a channel's pixels across
+        # threads, so its gradients would depend on the thread count (by 3e-3 of conv0's BN weight gradient,
+        # against 7e-7 planar), and one process would not reproduce a distributed run.
+        recorded = torch.is_grad_enabled() and (images.requires_grad or any(p.requires_grad for p in self.parameters()))
+        layout = torch.contiguous_format if recorded else torch.channels_last
         with autocast_disabled(images):
-            conv0 = self.conv0(at_least_float32(images))
+            conv0 = self.conv0(at_least_float32(images).contiguous(memory_format=layout))
         conv1 = self.conv1(conv0)
         conv2 = self.conv2(conv1)
         # 2. Top-down pathway (nearest x2 upsampling + lateral 1x1 convolutions); an ARF head per level.
@@ -126,7 +133,8 @@ class FeatureNet(nn.Module):
         stage2 = self.out2(top_down)
         top_down = _upsample2(top_down) + self.inner2(conv0)
         stage3 = self.out3(top_down)
-        return FeaturePyramid(stage1, stage2, stage3)
+        # Planar out, as every consumer (transformer, warping) expects.
+        return FeaturePyramid(*(stage.contiguous() for stage in (stage1, stage2, stage3)))
 
 
 def _upsample2(x: torch.Tensor) -> torch.Tensor:

@@ -15,6 +15,10 @@ order, so the output is the same: in float32 bit for bit (measured with MKL and 
 slabs of 18 columns and more; the default budget gives thousands), in float64 to the last bits (MKL splits a
 slab's product differently from the whole's). Both are differentiable, the gradient being the sum over the
 slabs (the convolution's up to that sum's order).
+
+PyTorch's own choice of kernel reads batch x channels x depth x height only, so it unfolds one volume of few
+channels, however wide: every CostRegNet convolution of one sample. :func:`conv3d_slabs` runs a float32 CPU
+convolution on oneDNN instead (``onednn=True``, the default), 10-30x faster here, with its column slabs.
 """
 
 from __future__ import annotations
@@ -57,6 +61,7 @@ def conv3d_slabs(
     padding: int | _Triple = 0,
     max_column_bytes: int = MAX_COLUMN_BYTES,
     max_reorder_bytes: int = MAX_REORDER_BYTES,
+    onednn: bool = True,
 ) -> torch.Tensor:
     """``F.conv3d(volume, weight, bias, stride, padding)``, over output slabs where that bounds its memory.
 
@@ -64,6 +69,13 @@ def conv3d_slabs(
     or on oneDNN with an input and output above ``max_reorder_bytes``; elsewhere (CUDA, small volumes) it is
     ``F.conv3d`` itself.
     Each slab reads its input and the halo, zero-padded at the volume's border as the convolution pads.
+
+    With ``onednn`` (the default) a float32 CPU convolution that PyTorch would unfold runs on oneDNN instead
+    (but a 1x1x1 one, which it computes as a single GEMM),
+    where PyTorch has it (``torch.backends.mkldnn``, enabled): PyTorch's choice reads batch x channels x depth x
+    height, so one volume of few channels unfolds, and here that is 10-30x slower (CostRegNet's 8 -> 8 conv at
+    8 x 256 x 320: 800 ms unfolded, 58 ms on oneDNN; 2 threads). The values are then oneDNN's, which differ from
+    the unfolding kernel's in the last bits (another summation order); ``onednn=False`` keeps PyTorch's kernel.
 
     Args:
         volume: shape `(B, C_in, D, H, W)`.
@@ -73,6 +85,7 @@ def conv3d_slabs(
         padding: as in ``F.conv3d`` (zeros).
         max_column_bytes: largest column buffer of one slab of an unfolding kernel.
         max_reorder_bytes: largest input and output of one slab on oneDNN.
+        onednn: run on oneDNN where PyTorch would unfold a float32 CPU convolution.
 
     Returns:
         shape `(B, C_out, D', H', W')`: the convolution.
@@ -84,6 +97,10 @@ def conv3d_slabs(
     kernel = tuple(weight.shape[2:])
     out_sizes = _conv_sizes(volume.shape[2:], kernel, stride, padding)
     backend = _backend(volume, weight, bias, stride, padding, False, (0, 0, 0))
+    conv = F.conv3d
+    # A 1x1x1 convolution is one GEMM on the unfolding kernel (nothing to unfold): faster than oneDNN's reorders.
+    if backend == "unfolds" and onednn and math.prod(kernel) > 1 and _onednn_takes(volume, weight):
+        backend, conv = "onednn", _onednn_conv3d
     batch, itemsize = volume.shape[0], volume.element_size()
     if backend == "unfolds":
         # the kernel unfolds every batch element at once: C_in x kD kH kW values per output voxel
@@ -97,8 +114,8 @@ def conv3d_slabs(
     else:
         slab = None
     if slab is None:
-        return F.conv3d(volume, weight, bias, stride, padding)
-    return _conv3d_by_slabs(volume, weight, bias, stride, padding, slab)
+        return conv(volume, weight, bias, stride, padding)
+    return _conv3d_by_slabs(volume, weight, bias, stride, padding, slab, conv)
 
 
 def conv_transpose3d_slabs(
@@ -206,8 +223,12 @@ def _conv3d_by_slabs(
     stride: _Triple,
     padding: _Triple,
     slab: _Triple,
+    conv: Callable[..., torch.Tensor] = F.conv3d,
 ) -> torch.Tensor:
-    """``F.conv3d(volume, weight, bias, stride, padding)`` over output slabs of ``slab`` depths, rows, columns."""
+    """``conv(volume, weight, bias, stride, padding)`` over output slabs of ``slab`` depths, rows, columns.
+
+    ``conv`` takes ``F.conv3d``'s positional arguments (``F.conv3d`` or ``_onednn_conv3d``).
+    """
     kernel = weight.shape[2:]
     out_sizes = _conv_sizes(volume.shape[2:], kernel, stride, padding)
 
@@ -221,7 +242,7 @@ def _conv3d_by_slabs(
             conv_padding[dim] = 0
         if any(pads):
             piece = F.pad(piece, pads)
-        return F.conv3d(piece, weight, bias, stride, conv_padding)
+        return conv(piece, weight, bias, stride, conv_padding)
 
     return _by_slabs(volume.new_empty(volume.shape[0], weight.shape[0], *out_sizes), slab, convolve)
 
@@ -264,6 +285,22 @@ def _conv_transpose3d_by_slabs(
         return out[(slice(None), slice(None), *(slice(c, c + b - a) for c, a, b in zip(crops, first, last)))]
 
     return _by_slabs(volume.new_empty(volume.shape[0], weight.shape[1], *out_sizes), slab, convolve)
+
+
+def _onednn_takes(volume: torch.Tensor, weight: torch.Tensor) -> bool:
+    """Whether oneDNN can compute this convolution: a float32 CPU one, with oneDNN built in and enabled."""
+    return (
+        volume.device.type == "cpu"
+        and volume.layout == torch.strided
+        and volume.dtype == weight.dtype == torch.float32
+        and torch.backends.mkldnn.is_available()
+        and torch.backends.mkldnn.enabled
+    )
+
+
+def _onednn_conv3d(volume, weight, bias, stride, padding) -> torch.Tensor:
+    """``F.conv3d(volume, weight, bias, stride, padding)`` on oneDNN whatever PyTorch would pick (differentiable)."""
+    return torch.ops.aten.mkldnn_convolution(volume, weight, bias, list(padding), list(stride), [1, 1, 1], 1)
 
 
 def _check_plain(conv: nn.modules.conv._ConvNd) -> None:

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import pytest
+import torch
 import torch.nn.functional as F
+
+from geomvs_models import slab_conv
 
 
 @pytest.fixture
@@ -22,3 +25,29 @@ def conv_calls(monkeypatch):
         return calls
 
     return count
+
+
+def _onednn_whole(volume, weight, bias=None, stride=1, padding=1):
+    return torch.ops.aten.mkldnn_convolution(volume, weight, bias, [padding] * 3, [stride] * 3, [1, 1, 1], 1)
+
+
+@pytest.fixture
+def onednn_whole():
+    """``onednn_whole(volume, weight, bias=None, stride=1, padding=1)``: a whole 3D convolution on oneDNN.
+
+    Asked directly of PyTorch's op: the reference of slab_conv's oneDNN path.
+    """
+    return _onednn_whole
+
+
+@pytest.fixture
+def onednn_calls(monkeypatch):
+    """The input shapes of every convolution slab_conv runs on oneDNN in PyTorch's stead, in the list it returns."""
+    calls, conv = [], slab_conv._onednn_conv3d
+
+    def counted(volume, *args):
+        calls.append(volume.shape)
+        return conv(volume, *args)
+
+    monkeypatch.setattr(slab_conv, "_onednn_conv3d", counted)
+    return calls

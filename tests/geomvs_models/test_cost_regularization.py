@@ -6,8 +6,11 @@ import torch.nn.functional as F
 from geomvs_models.cost_regularization import CostRegNet
 
 
-def test_cost_regnet_at_stage_three_size_is_cut_and_unchanged(monkeypatch, conv_calls):
-    """At 256x320 (the 8 -> 1 probability conv would unfold 566 MB) convolutions run in slabs: the same logits."""
+def test_cost_regnet_at_stage_three_size_is_cut_and_unchanged(monkeypatch, conv_calls, onednn_calls, onednn_whole):
+    """At 256x320 (the 8 -> 1 probability conv would unfold 566 MB) convolutions run in slabs: the same logits.
+
+    The same as whole convolutions on the same kernels (oneDNN for float32 on CPU, see slab_conv).
+    """
     torch.manual_seed(0)
     net = CostRegNet(1, 8).eval()
     volume = torch.randn(1, 1, 8, 256, 320)
@@ -16,22 +19,24 @@ def test_cost_regnet_at_stage_three_size_is_cut_and_unchanged(monkeypatch, conv_
     with torch.no_grad():
         logits = net(volume)
     assert logits.shape == (1, 1, 8, 256, 320)
-    assert len(calls) > 8 and len(transposed) > 3  # 8 convolutions and 3 transposed ones, some in slabs
+    # 8 convolutions and 3 transposed ones, some in slabs
+    assert len(calls) + len(onednn_calls) > 8 and len(transposed) > 3
     monkeypatch.undo()
+    conv = onednn_whole if torch.backends.mkldnn.is_available() else F.conv3d
+
+    def plain(block, x):
+        return block.bn(conv(x, block.conv.weight, None, block.conv.stride[0], block.conv.padding[0])).relu_()
+
     with torch.no_grad():
         x = volume
-        conv0 = _plain(net.conv0, x)
-        conv2 = _plain(net.conv2, _plain(net.conv1, conv0))
-        conv4 = _plain(net.conv4, _plain(net.conv3, conv2))
-        x = _plain(net.conv6, _plain(net.conv5, conv4))
+        conv0 = plain(net.conv0, x)
+        conv2 = plain(net.conv2, plain(net.conv1, conv0))
+        conv4 = plain(net.conv4, plain(net.conv3, conv2))
+        x = plain(net.conv6, plain(net.conv5, conv4))
         x = conv2 + _plain_transposed(net.conv9, conv4 + _plain_transposed(net.conv7, x))
         x = conv0 + _plain_transposed(net.conv11, x)
-        expected = F.conv3d(x, net.prob.weight, None, 1, 1)
+        expected = conv(x, net.prob.weight, None, 1, 1)
     assert torch.equal(logits, expected)
-
-
-def _plain(block, x):
-    return block.bn(F.conv3d(x, block.conv.weight, None, block.conv.stride, block.conv.padding)).relu_()
 
 
 def _plain_transposed(block, x):

@@ -162,6 +162,47 @@ def test_non_contiguous_inputs():
     torch.testing.assert_close(out, ref)
 
 
+def test_output_layout_follows_input_and_values_do_not():
+    """Channels last in, channels last out (a view of the GEMM's pixel rows), like F.conv2d; planar stays planar."""
+    input, offset, mask, weight, bias = random_case(seed=8)
+    planar = modulated_deform_conv2d(input, offset, mask, weight, bias)
+    assert planar.is_contiguous()
+    last = modulated_deform_conv2d(input.contiguous(memory_format=torch.channels_last), offset, mask, weight, bias)
+    assert last.is_contiguous(memory_format=torch.channels_last) and not last.is_contiguous()
+    assert torch.equal(last, planar)
+    expected = naive_deform_conv(input, offset, mask, weight, bias)
+    torch.testing.assert_close(planar, expected)
+
+
+def test_channels_last_backward_as_the_module_feeds_it():
+    """Channels-last input, offsets and mask sliced out of one channels-last (B, 3K, H, W) tensor: the naive grads.
+
+    That is how DeformConv2d slices its offset conv's output.
+    """
+    input, offset, mask, weight, bias = random_case(seed=16, offset_scale=2.0)
+    grad_out = torch.randn(2, 4, 5, 6, generator=torch.Generator().manual_seed(17), dtype=DTYPE)
+    packed = torch.cat([offset, mask], 1).contiguous(memory_format=torch.channels_last).requires_grad_()
+    image = input.contiguous(memory_format=torch.channels_last).requires_grad_()
+    ours = [image, packed[:, :18], packed[:, 18:], weight.clone().requires_grad_(), bias.clone().requires_grad_()]
+    out = modulated_deform_conv2d(*ours)
+    out.backward(grad_out.contiguous(memory_format=torch.channels_last))
+    naive = [t.clone().requires_grad_() for t in (input, offset, mask, weight, bias)]
+    naive_deform_conv(*naive).backward(grad_out)
+    assert image.grad.is_contiguous(memory_format=torch.channels_last)
+    torch.testing.assert_close(image.grad, naive[0].grad)
+    torch.testing.assert_close(packed.grad, torch.cat([naive[1].grad, naive[2].grad], 1))
+    for name, a, b in zip(("weight", "bias"), ours[3:], naive[3:]):
+        torch.testing.assert_close(a.grad, b.grad, msg=lambda m, name=name: f"{name}: {m}")
+
+
+def test_channels_last_gradcheck():
+    case = random_case(batch=1, channels=2, height=4, width=5, out_ch=2, offset_scale=1.0, seed=18)
+    leaves = tuple(t.contiguous(memory_format=torch.channels_last).requires_grad_() if t.dim() == 4
+                   else t.requires_grad_() for t in case)
+    assert torch.autograd.gradcheck(lambda *args: modulated_deform_conv2d(*args, chunk_rows=2), leaves,
+                                    eps=1e-6, atol=1e-6)
+
+
 def test_module_takes_images_of_any_strides():
     """A permuted input (numpy's HWC images transposed, as the official loaders give them) once failed in a view."""
     torch.manual_seed(0)

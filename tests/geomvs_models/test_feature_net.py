@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from geomvs_models import deform_conv
 from geomvs_models.feature_net import FeatureNet, FeaturePyramid
 
 FIXTURE = Path(__file__).resolve().parents[1] / "data" / "transmvsnet_reference" / "feature_net.npz"
@@ -45,6 +46,31 @@ def test_matches_official_outputs(reference):
         assert a.shape == e.shape, level
         # The reference's own float32-vs-float64 gap is ~2e-4 here (DCNs amplify rounding); we see <= 1.5e-4.
         torch.testing.assert_close(a, e, atol=5e-4, rtol=0, msg=lambda m, level=level: f"stage{level}: {m}")
+
+
+def test_inference_runs_channels_last_and_a_recorded_graph_planar(reference, monkeypatch):
+    """Channels last without a graph (faster convolutions), planar with one: the same values, planar features out.
+
+    Planar BatchNorm gradients do not depend on the thread count.
+    """
+    _, state, image, _ = reference
+    net = FeatureNet()
+    net.load_state_dict(state, strict=True)
+    net.eval()
+    layouts, conv = [], deform_conv.modulated_deform_conv2d
+
+    def recorded_layout(input, *args, **kwargs):
+        layouts.append(input.is_contiguous(memory_format=torch.channels_last) and not input.is_contiguous())
+        return conv(input, *args, **kwargs)
+
+    monkeypatch.setattr(deform_conv, "modulated_deform_conv2d", recorded_layout)
+    with torch.no_grad():
+        fast = net(image)
+    graph = net(image)
+    assert layouts == [True] * 9 + [False] * 9
+    for a, b in zip(fast, graph):
+        assert a.is_contiguous() and b.is_contiguous()
+        torch.testing.assert_close(a, b.detach(), atol=5e-4, rtol=0)
 
 
 @pytest.mark.parametrize("batch", [1, 2])

@@ -8,6 +8,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.autograd import gradcheck
 
+from geomvs_models import slab_conv
 from geomvs_models.slab_conv import (
     SlabConv3d,
     SlabConvTranspose3d,
@@ -51,6 +52,7 @@ def test_equals_conv3d(
     got = conv3d_slabs(
         volume, weight, b, stride=stride, padding=padding,
         max_column_bytes=_column_bytes_of_rows(rows, batch, in_channels, out_width, itemsize=volume.element_size()),
+        onednn=False,
     )
     assert got.shape == expected.shape
     if dtype == torch.float32:
@@ -67,8 +69,76 @@ def test_equals_conv3d(
 def test_a_small_enough_convolution_is_one_call(conv_calls):
     volume, weight = torch.rand(1, 2, 4, 6, 8), torch.rand(3, 2, 3, 3, 3)
     calls = conv_calls("conv3d")
-    out = conv3d_slabs(volume, weight, padding=1)
+    out = conv3d_slabs(volume, weight, padding=1, onednn=False)
     assert len(calls) == 1 and torch.equal(out, F.conv3d(volume, weight, padding=1))
+
+
+onednn_only = pytest.mark.skipif(not torch.backends.mkldnn.is_available(), reason="oneDNN")
+
+
+@onednn_only
+@pytest.mark.parametrize("bias", [False, True])
+@pytest.mark.parametrize("stride", [1, 2])
+def test_an_unfolded_float32_convolution_runs_on_onednn(conv_calls, onednn_calls, onednn_whole, bias, stride):
+    """PyTorch unfolds one volume of few channels (batch x channels x depth x height <= 20480); oneDNN takes it."""
+    gen = torch.Generator().manual_seed(11)
+    volume = torch.randn(1, 8, 8, 40, 48, generator=gen)
+    weight = torch.randn(8, 8, 3, 3, 3, generator=gen)
+    b = torch.randn(8, generator=gen) if bias else None
+    assert slab_conv._backend(volume, weight, b, (stride,) * 3, (1,) * 3, False, (0, 0, 0)) == "unfolds"
+    plain = conv_calls("conv3d")
+    got = conv3d_slabs(volume, weight, b, stride=stride, padding=1)
+    assert not plain and len(onednn_calls) == 1
+    assert torch.equal(got, onednn_whole(volume, weight, b, stride))
+    # the same convolution as PyTorch's own kernel, to float32 rounding (another summation order)
+    torch.testing.assert_close(got, F.conv3d(volume, weight, b, stride, 1), rtol=1e-5, atol=1e-4)
+
+
+@onednn_only
+@pytest.mark.parametrize("columns", [5, 18])
+def test_forced_onednn_convolutions_are_cut_into_columns_bit_for_bit(onednn_calls, onednn_whole, columns):
+    gen = torch.Generator().manual_seed(12)
+    volume = torch.randn(1, 8, 8, 64, 40, generator=gen)
+    weight = torch.randn(1, 8, 3, 3, 3, generator=gen)
+    column_bytes = (8 * 8 * 64 + 1 * 8 * 64) * 4
+    got = conv3d_slabs(volume, weight, padding=1, max_reorder_bytes=columns * column_bytes)
+    assert torch.equal(got, onednn_whole(volume, weight))
+    assert len(onednn_calls) == -(-40 // columns) > 1
+    assert all(call[2:4] == volume.shape[2:4] for call in onednn_calls)
+
+
+@onednn_only
+def test_forced_onednn_backward_matches_conv3d():
+    gen = torch.Generator().manual_seed(13)
+    volume = torch.randn(1, 4, 4, 12, 10, generator=gen)
+    weight = torch.randn(3, 4, 3, 3, 3, generator=gen)
+    bias = torch.randn(3, generator=gen)
+    upstream = torch.randn(1, 3, 4, 12, 10, generator=gen)
+    grads = []
+    for fn in (lambda v, w, b: F.conv3d(v, w, b, 1, 1), lambda v, w, b: conv3d_slabs(v, w, b, padding=1)):
+        inputs = [t.clone().requires_grad_() for t in (volume, weight, bias)]
+        (fn(*inputs) * upstream).sum().backward()
+        grads.append([t.grad for t in inputs])
+    for ours, theirs in zip(grads[1], grads[0], strict=True):
+        torch.testing.assert_close(ours, theirs, rtol=1e-4, atol=1e-4)
+
+
+def test_other_types_and_a_disabled_onednn_keep_pytorchs_kernel(conv_calls, onednn_calls):
+    gen = torch.Generator().manual_seed(14)
+    volume = torch.randn(1, 2, 4, 6, 8, generator=gen, dtype=torch.float64)
+    weight = torch.randn(3, 2, 3, 3, 3, generator=gen, dtype=torch.float64)
+    assert torch.equal(conv3d_slabs(volume, weight, padding=1), F.conv3d(volume, weight, padding=1))
+    volume, weight = volume.float(), weight.float()
+    with torch.backends.mkldnn.flags(enabled=False):
+        assert torch.equal(conv3d_slabs(volume, weight, padding=1), F.conv3d(volume, weight, padding=1))
+    assert not onednn_calls and len(conv_calls("conv3d")) == 0  # (counting starts here)
+    conv3d_slabs(volume, weight, padding=1, onednn=False)
+    assert not onednn_calls
+    # a 1x1x1 convolution (the view-weight net's) is one GEMM on PyTorch's kernel: faster than on oneDNN
+    volume, weight = torch.randn(1, 1, 8, 32, 40, generator=gen), torch.randn(16, 1, 1, 1, 1, generator=gen)
+    assert slab_conv._backend(volume, weight, None, (1,) * 3, (0,) * 3, False, (0, 0, 0)) == "unfolds"
+    assert torch.equal(conv3d_slabs(volume, weight), F.conv3d(volume, weight))
+    assert not onednn_calls
 
 
 @pytest.mark.skipif(not torch.backends.mkldnn.is_available(), reason="oneDNN")
@@ -184,13 +254,17 @@ def test_gradcheck(stride):
                      (volume, weight, bias))
 
 
-def test_slab_conv3d_is_a_conv3d():
+def test_slab_conv3d_is_a_conv3d(onednn_whole):
     conv = SlabConv3d(8, 1, 3, padding=1, bias=False)
     plain = nn.Conv3d(8, 1, 3, padding=1, bias=False)
     plain.load_state_dict(conv.state_dict(), strict=True)
     volume = torch.rand(1, 8, 8, 64, 80)
     with torch.no_grad():
-        assert torch.equal(conv(volume), plain(volume))
+        torch.testing.assert_close(conv(volume), plain(volume), rtol=1e-5, atol=1e-5)
+        if torch.backends.mkldnn.is_available():
+            assert torch.equal(conv(volume), onednn_whole(volume, conv.weight))
+        else:
+            assert torch.equal(conv(volume), plain(volume))
     with pytest.raises(ValueError, match="SlabConv3d: expected padding_mode='zeros'"):
         SlabConv3d(2, 2, 3, padding=1, padding_mode="reflect")
     with pytest.raises(ValueError, match="groups 1"):
