@@ -18,7 +18,8 @@ slabs (the convolution's up to that sum's order).
 
 PyTorch's own choice of kernel reads batch x channels x depth x height only, so it unfolds one volume of few
 channels, however wide: every CostRegNet convolution of one sample. :func:`conv3d_slabs` runs a float32 CPU
-convolution on oneDNN instead (``onednn=True``, the default), 10-30x faster here, with its column slabs.
+convolution on oneDNN instead (``onednn=True``, the default), 10-30x faster here, with its column slabs;
+:func:`conv_transpose3d_slabs` likewise where no graph is recorded (2-2.5x).
 """
 
 from __future__ import annotations
@@ -127,6 +128,7 @@ def conv_transpose3d_slabs(
     output_padding: int | _Triple = 0,
     max_column_bytes: int = MAX_COLUMN_BYTES,
     max_reorder_bytes: int = MAX_REORDER_BYTES,
+    onednn: bool = True,
 ) -> torch.Tensor:
     """``F.conv_transpose3d(volume, weight, None, stride, padding, output_padding)`` (no bias), over output slabs.
 
@@ -136,6 +138,11 @@ def conv_transpose3d_slabs(
     output value is summed across slabs), cropped from that piece's transposed convolution, padded as the
     whole one is.
 
+    With ``onednn`` (the default) and no graph to record, a float32 CPU one that PyTorch would unfold runs on
+    oneDNN's deconvolution instead, where PyTorch has it (its inference-only ``mkldnn`` op, as ``torch.compile``
+    uses it): CostRegNet's 16 -> 8 at 4 x 128 x 160, 74 ms unfolded, 31 ms on oneDNN (2 threads). The values then
+    differ from the unfolding kernel's in the last bits; ``onednn=False`` keeps PyTorch's kernel.
+
     Args:
         volume: shape `(B, C_in, D, H, W)`.
         weight: shape `(C_in, C_out, kD, kH, kW)`.
@@ -144,6 +151,7 @@ def conv_transpose3d_slabs(
         output_padding: as in ``F.conv_transpose3d``.
         max_column_bytes: largest column buffer of one slab of an unfolding kernel.
         max_reorder_bytes: largest input and output of one slab on oneDNN.
+        onednn: run on oneDNN where PyTorch would unfold a float32 CPU one and no graph is recorded.
 
     Returns:
         shape `(B, C_out, D', H', W')`: the transposed convolution.
@@ -156,6 +164,10 @@ def conv_transpose3d_slabs(
     kernel = tuple(weight.shape[2:])
     out_sizes = _transposed_sizes(volume.shape[2:], kernel, stride, padding, output_padding)
     backend = _backend(volume, weight, None, stride, padding, True, output_padding)
+    conv = F.conv_transpose3d
+    recorded = torch.is_grad_enabled() and (volume.requires_grad or weight.requires_grad)
+    if backend == "unfolds" and onednn and not recorded and _onednn_transposed_takes(volume, weight):
+        backend, conv = "onednn", _onednn_conv_transpose3d
     batch, itemsize = volume.shape[0], volume.element_size()
     if backend == "unfolds":
         # C_out x kD kH kW values per input voxel of every batch element
@@ -174,8 +186,8 @@ def conv_transpose3d_slabs(
     else:
         slab = None
     if slab is None:
-        return F.conv_transpose3d(volume, weight, None, stride, padding, output_padding)
-    return _conv_transpose3d_by_slabs(volume, weight, stride, padding, output_padding, slab)
+        return conv(volume, weight, None, stride, padding, output_padding)
+    return _conv_transpose3d_by_slabs(volume, weight, stride, padding, output_padding, slab, conv)
 
 
 class SlabConv3d(nn.Conv3d):
@@ -254,8 +266,12 @@ def _conv_transpose3d_by_slabs(
     padding: _Triple,
     output_padding: _Triple,
     slab: _Triple,
+    conv: Callable[..., torch.Tensor] = F.conv_transpose3d,
 ) -> torch.Tensor:
-    """``F.conv_transpose3d(volume, weight, None, stride, padding, output_padding)`` over output slabs."""
+    """``conv(volume, weight, None, stride, padding, output_padding)`` over output slabs.
+
+    ``conv`` takes ``F.conv_transpose3d``'s positional arguments (it or ``_onednn_conv_transpose3d``).
+    """
     kernel = weight.shape[2:]
     out_sizes = _transposed_sizes(volume.shape[2:], kernel, stride, padding, output_padding)
 
@@ -281,7 +297,7 @@ def _conv_transpose3d_by_slabs(
             start, stop = reads(dim, first[dim], last[dim])
             piece = piece.narrow(dim + 2, start, stop - start)
             crops[dim] = first[dim] - start * stride[dim]  # where output `first` is in the piece's
-        out = F.conv_transpose3d(piece, weight, None, stride, padding, output_padding)
+        out = conv(piece, weight, None, stride, padding, output_padding)
         return out[(slice(None), slice(None), *(slice(c, c + b - a) for c, a, b in zip(crops, first, last)))]
 
     return _by_slabs(volume.new_empty(volume.shape[0], weight.shape[1], *out_sizes), slab, convolve)
@@ -301,6 +317,18 @@ def _onednn_takes(volume: torch.Tensor, weight: torch.Tensor) -> bool:
 def _onednn_conv3d(volume, weight, bias, stride, padding) -> torch.Tensor:
     """``F.conv3d(volume, weight, bias, stride, padding)`` on oneDNN whatever PyTorch would pick (differentiable)."""
     return torch.ops.aten.mkldnn_convolution(volume, weight, bias, list(padding), list(stride), [1, 1, 1], 1)
+
+
+def _onednn_transposed_takes(volume: torch.Tensor, weight: torch.Tensor) -> bool:
+    """Whether oneDNN can compute this transposed convolution through PyTorch's inference-only op."""
+    return _onednn_takes(volume, weight) and hasattr(torch.ops.mkldnn, "_convolution_transpose_pointwise")
+
+
+def _onednn_conv_transpose3d(volume, weight, bias, stride, padding, output_padding) -> torch.Tensor:
+    """``F.conv_transpose3d(volume, weight, bias, stride, padding, output_padding)`` on oneDNN (no autograd)."""
+    return torch.ops.mkldnn._convolution_transpose_pointwise(
+        volume, weight, bias, list(padding), list(output_padding), list(stride), [1, 1, 1], 1, "none", [], ""
+    )
 
 
 def _check_plain(conv: nn.modules.conv._ConvNd) -> None:

@@ -40,14 +40,36 @@ def onednn_whole():
     return _onednn_whole
 
 
-@pytest.fixture
-def onednn_calls(monkeypatch):
-    """The input shapes of every convolution slab_conv runs on oneDNN in PyTorch's stead, in the list it returns."""
-    calls, conv = [], slab_conv._onednn_conv3d
+def _recorder(monkeypatch, name: str) -> list:
+    calls, conv = [], getattr(slab_conv, name)
 
     def counted(volume, *args):
         calls.append(volume.shape)
         return conv(volume, *args)
 
-    monkeypatch.setattr(slab_conv, "_onednn_conv3d", counted)
+    monkeypatch.setattr(slab_conv, name, counted)
     return calls
+
+
+@pytest.fixture
+def onednn_calls(monkeypatch):
+    """The input shapes of every convolution slab_conv runs on oneDNN in PyTorch's stead, in the list it returns."""
+    return _recorder(monkeypatch, "_onednn_conv3d")
+
+
+@pytest.fixture
+def onednn_transposed_calls(monkeypatch):
+    """The same for the transposed convolutions."""
+    return _recorder(monkeypatch, "_onednn_conv_transpose3d")
+
+
+@pytest.fixture
+def onednn_whole_transposed():
+    """``onednn_whole_transposed(volume, weight, stride, padding, output_padding)``: the whole one on oneDNN."""
+
+    def whole(volume, weight, stride, padding, output_padding):
+        return torch.ops.mkldnn._convolution_transpose_pointwise(
+            volume, weight, None, [padding] * 3, [output_padding] * 3, [stride] * 3, [1, 1, 1], 1, "none", [], ""
+        )
+
+    return whole

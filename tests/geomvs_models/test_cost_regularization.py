@@ -6,7 +6,9 @@ import torch.nn.functional as F
 from geomvs_models.cost_regularization import CostRegNet
 
 
-def test_cost_regnet_at_stage_three_size_is_cut_and_unchanged(monkeypatch, conv_calls, onednn_calls, onednn_whole):
+def test_cost_regnet_at_stage_three_size_is_cut_and_unchanged(
+    monkeypatch, conv_calls, onednn_calls, onednn_transposed_calls, onednn_whole, onednn_whole_transposed
+):
     """At 256x320 (the 8 -> 1 probability conv would unfold 566 MB) convolutions run in slabs: the same logits.
 
     The same as whole convolutions on the same kernels (oneDNN for float32 on CPU, see slab_conv).
@@ -20,12 +22,18 @@ def test_cost_regnet_at_stage_three_size_is_cut_and_unchanged(monkeypatch, conv_
         logits = net(volume)
     assert logits.shape == (1, 1, 8, 256, 320)
     # 8 convolutions and 3 transposed ones, some in slabs
-    assert len(calls) + len(onednn_calls) > 8 and len(transposed) > 3
+    assert len(calls) + len(onednn_calls) > 8 and len(transposed) + len(onednn_transposed_calls) > 3
     monkeypatch.undo()
-    conv = onednn_whole if torch.backends.mkldnn.is_available() else F.conv3d
+    onednn = torch.backends.mkldnn.is_available()
+    conv = onednn_whole if onednn else F.conv3d
+    deconv = onednn_whole_transposed if onednn else lambda x, w, *args: F.conv_transpose3d(x, w, None, *args)
 
     def plain(block, x):
         return block.bn(conv(x, block.conv.weight, None, block.conv.stride[0], block.conv.padding[0])).relu_()
+
+    def plain_transposed(block, x):
+        c = block.conv
+        return block.bn(deconv(x, c.weight, c.stride[0], c.padding[0], c.output_padding[0])).relu_()
 
     with torch.no_grad():
         x = volume
@@ -33,15 +41,10 @@ def test_cost_regnet_at_stage_three_size_is_cut_and_unchanged(monkeypatch, conv_
         conv2 = plain(net.conv2, plain(net.conv1, conv0))
         conv4 = plain(net.conv4, plain(net.conv3, conv2))
         x = plain(net.conv6, plain(net.conv5, conv4))
-        x = conv2 + _plain_transposed(net.conv9, conv4 + _plain_transposed(net.conv7, x))
-        x = conv0 + _plain_transposed(net.conv11, x)
+        x = conv2 + plain_transposed(net.conv9, conv4 + plain_transposed(net.conv7, x))
+        x = conv0 + plain_transposed(net.conv11, x)
         expected = conv(x, net.prob.weight, None, 1, 1)
     assert torch.equal(logits, expected)
-
-
-def _plain_transposed(block, x):
-    conv = block.conv
-    return block.bn(F.conv_transpose3d(x, conv.weight, None, conv.stride, conv.padding, conv.output_padding)).relu_()
 
 
 def _random_statistics(net):

@@ -294,7 +294,7 @@ def test_transposed_equals_conv_transpose3d_bit_for_bit(
     calls = conv_calls("conv_transpose3d")
     got = conv_transpose3d_slabs(
         volume, weight, stride=stride, padding=padding, output_padding=output_padding,
-        max_column_bytes=rows * out_channels * 27 * size[2] * 4,
+        max_column_bytes=rows * out_channels * 27 * size[2] * 4, onednn=False,
     )
     assert got.shape == expected.shape
     assert torch.equal(got, expected)
@@ -304,8 +304,37 @@ def test_transposed_equals_conv_transpose3d_bit_for_bit(
 def test_transposed_small_enough_is_one_call(conv_calls):
     volume, weight = torch.rand(1, 4, 2, 3, 4), torch.rand(4, 2, 3, 3, 3)
     calls = conv_calls("conv_transpose3d")
-    out = conv_transpose3d_slabs(volume, weight, stride=2, padding=1, output_padding=1)
+    out = conv_transpose3d_slabs(volume, weight, stride=2, padding=1, output_padding=1, onednn=False)
     assert len(calls) == 1 and torch.equal(out, F.conv_transpose3d(volume, weight, None, 2, 1, 1))
+
+
+@onednn_only
+@pytest.mark.parametrize("columns", [None, 7, 21])
+def test_an_unfolded_transposed_convolution_without_a_graph_runs_on_onednn(
+    conv_calls, onednn_transposed_calls, onednn_whole_transposed, columns
+):
+    """CostRegNet's stage-3 conv11 shape, fewer rows: on oneDNN's deconvolution, whole or in columns, bit for bit."""
+    gen = torch.Generator().manual_seed(15)
+    volume = torch.randn(1, 16, 4, 24, 40, generator=gen)
+    weight = torch.randn(16, 8, 3, 3, 3, generator=gen)
+    assert slab_conv._backend(volume, weight, None, (2,) * 3, (1,) * 3, True, (1,) * 3) == "unfolds"
+    plain = conv_calls("conv_transpose3d")
+    budget = {} if columns is None else {"max_reorder_bytes": columns * (16 * 4 * 24 / 2 + 8 * 8 * 48) * 4}
+    got = conv_transpose3d_slabs(volume, weight, stride=2, padding=1, output_padding=1, **budget)
+    assert not plain and len(onednn_transposed_calls) == (1 if columns is None else -(-80 // columns))
+    assert torch.equal(got, onednn_whole_transposed(volume, weight, 2, 1, 1))
+    torch.testing.assert_close(got, F.conv_transpose3d(volume, weight, None, 2, 1, 1), rtol=1e-5, atol=1e-4)
+
+
+def test_a_transposed_convolution_recording_a_graph_keeps_pytorchs_kernel(conv_calls, onednn_transposed_calls):
+    """With a graph PyTorch's kernel runs, differentiable: oneDNN's deconvolution op has no autograd."""
+    gen = torch.Generator().manual_seed(16)
+    volume = torch.randn(1, 4, 3, 6, 8, generator=gen, requires_grad=True)
+    weight = torch.randn(4, 2, 3, 3, 3, generator=gen)
+    calls = conv_calls("conv_transpose3d")
+    out = conv_transpose3d_slabs(volume, weight, stride=2, padding=1, output_padding=1)
+    assert len(calls) == 1 and not onednn_transposed_calls and out.requires_grad
+    assert torch.equal(out, F.conv_transpose3d(volume, weight, None, 2, 1, 1))
 
 
 @pytest.mark.parametrize("stride,padding,output_padding", [(2, 1, 1), (1, 1, 0), (2, 0, 0)])
@@ -321,13 +350,17 @@ def test_transposed_gradcheck(stride, padding, output_padding):
     )
 
 
-def test_slab_conv_transpose3d_is_a_conv_transpose3d():
+def test_slab_conv_transpose3d_is_a_conv_transpose3d(onednn_whole_transposed):
     conv = SlabConvTranspose3d(16, 8, 3, stride=2, padding=1, output_padding=1, bias=False)
     plain = nn.ConvTranspose3d(16, 8, 3, stride=2, padding=1, output_padding=1, bias=False)
     plain.load_state_dict(conv.state_dict(), strict=True)
     volume = torch.rand(1, 16, 4, 64, 80)
     with torch.no_grad():
-        assert torch.equal(conv(volume), plain(volume))
+        torch.testing.assert_close(conv(volume), plain(volume), rtol=1e-5, atol=1e-4)
+        if torch.backends.mkldnn.is_available():
+            assert torch.equal(conv(volume), onednn_whole_transposed(volume, conv.weight, 2, 1, 1))
+        else:
+            assert torch.equal(conv(volume), plain(volume))
     with pytest.raises(ValueError, match="SlabConvTranspose3d: expected bias=False"):
         SlabConvTranspose3d(2, 2, 3)
     with pytest.raises(ValueError, match="SlabConvTranspose3d: expected padding_mode='zeros', dilation 1"):
