@@ -28,7 +28,7 @@ reprojected depth.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import NamedTuple
 
 import numpy as np
@@ -368,6 +368,8 @@ def _round_trip(
     batch, views, src_h, src_w = src_depths.shape
     dtype = depth.dtype
     tiny = torch.finfo(dtype).tiny
+    # valid needs positive src_z, sampled and back_z: their minimum is tested once, a comparison into bool
+    # costing several times a float minimum on CPU (measured). `positive` gathers what the branch adds to it.
     if maps.official is not None:
         # OpenCV rounds pixel coordinates, so they are computed as the official numpy code computes its
         # cv2.remap maps: its float32 camera matrices applied in float64, handed over as float32 (float32
@@ -382,9 +384,8 @@ def _round_trip(
         sampled, tapped = _remap_opencv(src_depths.reshape(batch * views, src_h, src_w),
                                         xy.reshape(batch * views, 2, -1).float())
         sampled = sampled[:, None]
-        src_z = src_z.to(dtype)
+        positive = src_z.to(dtype)
         inside = tapped.reshape(batch, views, -1)
-        inside &= src_z > 0
         inside &= depth > 0
         grid = (xy * torch.tensor(maps.grid_scale, dtype=work, device=depth.device)[:, None] - 1).to(dtype)
     else:
@@ -392,15 +393,16 @@ def _round_trip(
         fwd = torch.bmm(maps.fwd, ref_h).reshape(batch, views, 3, -1)  # one GEMM for all source views
         src_z = fwd[:, :, 2]
         # Behind the camera the quotient is meaningless but must stay finite (CUDA reads a NaN grid as
-        # pixel 0): the clamps keep it finite and off the image, and `inside` drops it anyway.
-        grid = (fwd[:, :, :2] / src_z.clamp(min=tiny)[:, :, None]).clamp(-2.0, 2.0)
+        # pixel 0): the clamps keep it finite and off the image, and `positive` drops it anyway.
+        grid = (fwd[:, :, :2] / src_z.clamp(min=tiny)[:, :, None]).clamp_(-2.0, 2.0)
         # A few ulps of slack keep pixel centres that land exactly on the border (a source camera equal to
         # the reference, say) inside despite rounding; bilinear weights there are ~1e-6 off the border.
-        edge = 1 + 32 * torch.finfo(dtype).eps
+        # Inside is max(|t_x|, |t_y|) <= 1 + 32 eps, i.e. < 1 + 33 eps (the next float), i.e. 1 + 33 eps minus
+        # it > 0 (a difference of distinct floats is never rounded to zero): one more term of `positive`.
         bound = grid.detach().abs()
-        inside = torch.maximum(bound[:, :, 0], bound[:, :, 1], out=bound[:, :, 0]) <= edge
-        inside &= src_z > 0
-        inside &= depth > 0
+        bound = torch.maximum(bound[:, :, 0], bound[:, :, 1], out=bound[:, :, 0])
+        positive = torch.minimum(bound.neg_().add_(1 + 33 * torch.finfo(dtype).eps), src_z)
+        inside = depth > 0
         sampled = F.grid_sample(
             src_depths.reshape(batch * views, 1, src_h, src_w),
             grid.reshape(batch * views, 2, 1, -1).permute(0, 2, 3, 1),
@@ -410,12 +412,12 @@ def _round_trip(
         ).reshape(batch * views, 1, -1)
 
     # (x' d', y' d', d') = R_back @ (t_x, t_y, 1) * d_src + shift.
-    rotated = torch.bmm(maps.back_rot, grid.reshape(batch * views, 2, -1)) + maps.back_col
+    rotated = torch.bmm(maps.back_rot, grid.reshape(batch * views, 2, -1)).add_(maps.back_col)
     back = torch.addcmul(maps.back_shift, rotated, sampled).reshape(batch, views, 3, -1)
     sampled = sampled.reshape(batch, views, -1)
-    valid = inside
-    valid &= sampled > 0
-    valid &= back[:, :, 2] > 0
+    # No NaN reaches the minimum from finite inputs, so "> 0" rejects exactly what the comparisons did.
+    valid = torch.minimum(torch.minimum(positive, sampled.detach()), back[:, :, 2].detach()) > 0
+    valid &= inside
     return _RoundTrip(depth, pixels, grid, sampled, back, valid)
 
 
@@ -443,6 +445,33 @@ def _count_dtype(views: int) -> torch.dtype:
     return torch.uint8 if views < 256 else torch.int64
 
 
+# Counting the views at or below each level code, for all levels at once: a view with code c adds
+# _CUMULATIVE[c], whose 4-bit field j is 1 when c <= j; summing a group of at most 15 views keeps each field
+# below 16. A gather and a sum replace a histogram scatter that costs several times as much (measured).
+_FIELD_BITS = 4
+_GROUP_VIEWS = 2**_FIELD_BITS - 1
+_CUMULATIVE = torch.tensor(
+    [sum(1 << (_FIELD_BITS * j) for j in range(code, DYNAMIC_LEVELS[-1])) for code in range(DYNAMIC_LEVELS[-1] + 1)]
+)
+# 1 for the codes that pass level 10, the averaging weights.
+_AGREES = torch.tensor([1.0] * DYNAMIC_LEVELS[-1] + [0.0])
+
+
+def _at_most(code: torch.Tensor) -> Callable[[int], torch.Tensor]:
+    """For level codes `(B, S, n)` int32 in ``[0, 10]``: ``j ->`` the number `(B, n)` int64 of views with code <= j."""
+    table = _CUMULATIVE.to(code.device)
+    packed = [
+        table.index_select(0, group.reshape(-1)).reshape(group.shape).sum(dim=1)
+        for group in code.split(_GROUP_VIEWS, dim=1)
+    ]
+
+    def count(j: int) -> torch.Tensor:
+        fields = [(word >> (_FIELD_BITS * j)) & _GROUP_VIEWS for word in packed]
+        return fields[0] if len(fields) == 1 else sum(fields)
+
+    return count
+
+
 def _world_from_pixels(intrinsics: torch.Tensor, extrinsics: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     """``(x d, y d, d, 1)`` -> world, `(B, 3, 4)`: the inverse projection matrix, inverted in float64."""
     work = dtype if intrinsics.device.type == "mps" else torch.float64
@@ -462,13 +491,17 @@ def _to_world(world_from_pix: torch.Tensor, homogeneous: torch.Tensor) -> torch.
 def _averaged(
     trip: _RoundTrip, agree: torch.Tensor, count: torch.Tensor, world_from_pix: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Mean depth `(B, n)` and mean world point `(B, 3, n)` over the reference and agreeing views."""
-    weighted = trip.back * agree.to(trip.depth.dtype)[:, :, None]  # (B, S, 3, n)
+    """Mean depth `(B, n)` and mean world point `(B, 3, n)` over the reference and agreeing views.
+
+    ``agree`` `(B, S, n)` is 1 where a view agrees and 0 elsewhere, in the depth dtype.
+    """
+    back, agree = trip.back, agree[:, :, None]
     # Summed view after view: a reduction kernel may split the views between threads depending on n, and
-    # the result must not depend on how the pixels were chunked or selected.
-    summed = weighted[:, 0]
-    for view in range(1, weighted.shape[1]):
-        summed = summed + weighted[:, view]  # (B, 3, n)
+    # the result must not depend on how the pixels were chunked or selected. Each step adds back * agree,
+    # exact since agree is 0 or 1; addcmul forms no (B, S, 3, n) product.
+    summed = back[:, 0] * agree[:, 0]
+    for view in range(1, back.shape[1]):
+        summed = summed.addcmul_(back[:, view], agree[:, view])  # (B, 3, n)
     mean = (summed + _homogeneous(trip.pixels, trip.depth)) / (count[:, None] + 1).to(trip.depth.dtype)
     # The mean homogeneous pixel maps to the mean world point.
     return mean[:, 2], _to_world(world_from_pix, mean)
@@ -620,7 +653,8 @@ def geometric_consistency(
         agree &= rel < depth_threshold
         agree &= chunk.trip.valid
         count = agree.sum(dim=1, dtype=count_dtype)
-        chunks.append((chunk, (agree, count, *_averaged(chunk.trip, agree, count, world_from_pix[chunk.batch]))))
+        weight = agree.view(torch.uint8).to(ref_depth.dtype)  # as bytes: a bool cast is several times slower
+        chunks.append((chunk, (agree, count, *_averaged(chunk.trip, weight, count, world_from_pix[chunk.batch]))))
     fills = None
     if mask is not None:  # no view agrees with a pixel left out
         nothing = torch.zeros(dims["B"], dims["S"], dims["H"] * dims["W"], dtype=torch.bool, device=mask.device)
@@ -735,34 +769,32 @@ def dynamic_consistency(
     dims = _check_inputs(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics, mask)
     batch, views, height, width = dims["B"], dims["S"], dims["H"], dims["W"]
     top = DYNAMIC_LEVELS[-1]
-    count_dtype = _count_dtype(views)
     world_from_pix = _world_from_pixels(ref_intrinsics, ref_extrinsics, ref_depth.dtype)
     chunks = []
     for chunk in _round_trips(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics,
                               sampling, mask):
         trip = chunk.trip
         # Level i passes iff 4 dist < i and 1300 rel < i, i.e. iff floor(max(4 dist, 1300 rel)) <= i - 1:
-        # one integer code per view, clamped to `top` (passes no level) and forced there where invalid.
-        # The thresholds grow with i, so passing a level implies passing all the higher ones.
+        # one integer code per view, forced to `top` (passes no level) where invalid, then clamped there.
+        # The thresholds grow with i, so passing a level implies passing all the higher ones. The forcing is a
+        # float maximum with 0 or `top`, after the garbage NaN that an invalid view may hold is replaced:
+        # masked_fill, where and fmax are several times slower on CPU, and so are casts from bool and into
+        # uint8 (measured), hence the bytes and int32.
         dist, scaled_rel = _errors(trip, depth_scale=1300.0)
-        code = torch.maximum(dist.mul_(4), scaled_rel, out=dist).clamp_(max=top).to(torch.uint8)
-        code.masked_fill_(~trip.valid, top)
-        histogram = torch.zeros(code.shape[0], top + 1, code.shape[-1], dtype=count_dtype, device=code.device)
-        histogram.scatter_add_(1, code.long(), torch.ones((), dtype=count_dtype, device=code.device).expand(code.shape))
-        # Running sum over codes: at_most = #views with code <= j, i.e. passing level j + 1.
-        at_most = histogram[:, 0]
-        keep = torch.zeros_like(at_most, dtype=torch.bool)
-        for j in range(1, top):
-            at_most = at_most + histogram[:, j]
-            if DYNAMIC_LEVELS[0] <= j + 1 <= min(views, top):
-                keep |= at_most >= j + 1
-        count = at_most  # views passing level 10
-        keep |= count >= int(min_views)
-        chunks.append((chunk, (keep, count, *_averaged(trip, code < top, count, world_from_pix[chunk.batch]))))
+        score = torch.maximum(dist.mul_(4), scaled_rel, out=dist).nan_to_num_(nan=top)
+        forced = trip.valid.view(torch.uint8).to(score.dtype).mul_(-top).add_(top)  # 0 where valid, else top
+        code = torch.maximum(score, forced, out=score).clamp_(max=top).to(torch.int32)
+        at_most = _at_most(code)
+        count = at_most(top - 1)  # views passing level 10
+        keep = count >= int(min_views)
+        for j in range(DYNAMIC_LEVELS[0] - 1, min(views, top)):
+            keep |= at_most(j) >= j + 1  # level j + 1
+        agree = _AGREES.to(score.device, score.dtype).index_select(0, code.reshape(-1)).reshape(code.shape)
+        chunks.append((chunk, (keep, count, *_averaged(trip, agree, count, world_from_pix[chunk.batch]))))
     fills = None
     if mask is not None:  # a pixel left out is not kept
         fills = (torch.zeros(batch, height * width, dtype=torch.bool, device=mask.device),
-                 *_unchecked(ref_depth, world_from_pix, count_dtype))
+                 *_unchecked(ref_depth, world_from_pix, torch.int64))
     keep, count, mean_depth, points = _assembled(chunks, fills)
     return FilteredDepth(
         keep.reshape(batch, height, width),

@@ -130,7 +130,7 @@ def _colors(image: torch.Tensor | None, index: torch.Tensor) -> np.ndarray:
     if image is None:
         return np.full((len(index), 3), 255, dtype=np.uint8)
     # Channel-planar (3, M) until the end: elementwise kernels over transposed (M, 3) views are several times slower.
-    picked = image.reshape(3, -1)[:, index]
+    picked = image.reshape(3, -1).index_select(1, index)  # several times faster than [:, index] (measured)
     if picked.dtype != torch.uint8:
         picked = picked.clamp(0, 1).mul_(255).round_().to(torch.uint8)
     return picked.T.cpu().numpy()
@@ -201,9 +201,9 @@ def _fuse_one(
     mask = geo & photo
     index = mask.reshape(-1).nonzero()[:, 0]
     if average == "depth":
-        points = _lift(index, result.depth.reshape(-1)[index], ref.intrinsics, ref.extrinsics, width)
+        points = _lift(index, result.depth.reshape(-1).index_select(0, index), ref.intrinsics, ref.extrinsics, width)
     else:
-        points = result.points.reshape(-1, 3)[index]
+        points = result.points.reshape(-1, 3).index_select(0, index)
     return FusedView(
         view_id,
         points.detach().to(torch.float32).cpu().numpy(),

@@ -373,11 +373,14 @@ def _naive_dynamic(args, thres_view):
     return mask, depth, points, count10
 
 
-@pytest.mark.parametrize("views,thres_view,sigma", [(3, 3, 0.002), (5, 2, 0.003), (10, 3, 0.002), (10, 5, 0.004)])
+# 17 sources: more views than one 4-bit field of the level counts holds (15), so they are counted in two groups.
+@pytest.mark.parametrize(
+    "views,thres_view,sigma", [(3, 3, 0.002), (5, 2, 0.003), (10, 3, 0.002), (10, 5, 0.004), (17, 12, 0.003)]
+)
 def test_dynamic_matches_naive_loop(views, thres_view, sigma):
-    _, depths, k, e = _scene(11, 12, 16)
+    _, depths, k, e = _scene(max(11, views + 1), 12, 16)
     noisy = _noisy(depths, sigma, seed=views)
-    args = _split(noisy, k, e, 5, [j for j in range(11) if j != 5][:views])
+    args = _split(noisy, k, e, 5, [j for j in range(len(depths)) if j != 5][:views])
     out = dynamic_consistency(*args, min_views=thres_view)
     mask, depth, points, count10 = _naive_dynamic(args, thres_view)
     assert 0.05 < mask.mean() < 0.95  # the noise puts pixels on both sides
