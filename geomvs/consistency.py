@@ -28,7 +28,7 @@ reprojected depth.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from typing import NamedTuple
 
 import numpy as np
@@ -431,8 +431,8 @@ def _errors(trip: _RoundTrip, *, depth_scale: float = 1.0) -> tuple[torch.Tensor
     back, depth = trip.back.detach(), trip.depth.detach()
     back_z = back[:, :, 2]
     tiny = torch.finfo(depth.dtype).tiny
-    offset = back[:, :, :2] / back_z.clamp(min=tiny)[:, :, None]
-    offset -= trip.pixels
+    # -(u, v) + (x' d', y' d') / d' in one pass: the same quotient and the same rounded difference.
+    offset = torch.addcdiv(-trip.pixels, back[:, :, :2], back_z.clamp(min=tiny)[:, :, None])
     dist = torch.hypot(offset[:, :, 0], offset[:, :, 1])
     rel = back_z - depth
     # One division per pixel instead of per pixel and view.
@@ -445,11 +445,16 @@ def _count_dtype(views: int) -> torch.dtype:
     return torch.uint8 if views < 256 else torch.int64
 
 
-# Counting the views at or below each level code, for all levels at once: a view with code c adds
-# _CUMULATIVE[c], whose 4-bit field j is 1 when c <= j; summing a group of at most 15 views keeps each field
-# below 16. A gather and a sum replace a histogram scatter that costs several times as much (measured).
-_FIELD_BITS = 4
-_GROUP_VIEWS = 2**_FIELD_BITS - 1
+# The dynamic levels as integer arithmetic on packed counts (a "SIMD within a register" trick). A view with
+# level code c adds _CUMULATIVE[c], whose 5-bit field j (j = 0 .. 9) is 1 when c <= j: summed over up to 15
+# views, field j holds the number of views with code <= j, i.e. passing level j + 1. Adding 16 - (j + 1) to
+# field j sets its top bit (16) exactly when that number reaches j + 1, without carrying into field j + 1
+# (at most 15 + 14 < 32): every level's test in one addition and one mask. A gather and a sum over the views
+# and a few operations per pixel replace a histogram scatter and a loop over the levels, several times
+# slower (measured).
+_FIELD_BITS = 5
+_FIELD_TOP = 1 << (_FIELD_BITS - 1)  # 16: the top bit of a field
+_GROUP_VIEWS = _FIELD_TOP - 1  # 15: views summed into one word
 _CUMULATIVE = torch.tensor(
     [sum(1 << (_FIELD_BITS * j) for j in range(code, DYNAMIC_LEVELS[-1])) for code in range(DYNAMIC_LEVELS[-1] + 1)]
 )
@@ -457,19 +462,37 @@ _CUMULATIVE = torch.tensor(
 _AGREES = torch.tensor([1.0] * DYNAMIC_LEVELS[-1] + [0.0])
 
 
-def _at_most(code: torch.Tensor) -> Callable[[int], torch.Tensor]:
-    """For level codes `(B, S, n)` int32 in ``[0, 10]``: ``j ->`` the number `(B, n)` int64 of views with code <= j."""
+def _field(word: torch.Tensor, j: int) -> torch.Tensor:
+    return (word >> (_FIELD_BITS * j)) & (2**_FIELD_BITS - 1)
+
+
+def _dynamic_levels(code: torch.Tensor, min_views: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pixels kept by the dynamic rule, and the views passing level 10, of level codes `(B, S, n)` int32 in [0, 10].
+
+    Returns:
+        keep `(B, n)` bool and count `(B, n)` int64.
+    """
+    views, top = code.shape[1], DYNAMIC_LEVELS[-1]
     table = _CUMULATIVE.to(code.device)
-    packed = [
+    words = [
         table.index_select(0, group.reshape(-1)).reshape(group.shape).sum(dim=1)
         for group in code.split(_GROUP_VIEWS, dim=1)
     ]
-
-    def count(j: int) -> torch.Tensor:
-        fields = [(word >> (_FIELD_BITS * j)) & _GROUP_VIEWS for word in packed]
-        return fields[0] if len(fields) == 1 else sum(fields)
-
-    return count
+    if len(words) == 1:
+        word = words[0]
+        count = _field(word, top - 1)
+    else:
+        # Fields summed over the groups, then packed again at most 15: the tests need no more (j + 1 <= 10).
+        fields = [sum(_field(w, j) for w in words) for j in range(top)]
+        count = fields[-1]
+        word = sum(f.clamp(max=_GROUP_VIEWS) << (_FIELD_BITS * j) for j, f in enumerate(fields))
+    # Level j + 1 for 2 <= j + 1 <= min(S, 10): field j >= j + 1.
+    levels = range(DYNAMIC_LEVELS[0] - 1, min(views, top))
+    offset = sum((_FIELD_TOP - (j + 1)) << (_FIELD_BITS * j) for j in levels)
+    tops = sum(_FIELD_TOP << (_FIELD_BITS * j) for j in levels)
+    keep = ((word + offset) & tops).bool()
+    keep |= count >= min_views
+    return keep, count
 
 
 def _world_from_pixels(intrinsics: torch.Tensor, extrinsics: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
@@ -767,7 +790,7 @@ def dynamic_consistency(
     if int(min_views) < 1:
         raise ValueError(f"min_views: expected at least 1, got {min_views}")
     dims = _check_inputs(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics, mask)
-    batch, views, height, width = dims["B"], dims["S"], dims["H"], dims["W"]
+    batch, height, width = dims["B"], dims["H"], dims["W"]
     top = DYNAMIC_LEVELS[-1]
     world_from_pix = _world_from_pixels(ref_intrinsics, ref_extrinsics, ref_depth.dtype)
     chunks = []
@@ -784,11 +807,7 @@ def dynamic_consistency(
         score = torch.maximum(dist.mul_(4), scaled_rel, out=dist).nan_to_num_(nan=top)
         forced = trip.valid.view(torch.uint8).to(score.dtype).mul_(-top).add_(top)  # 0 where valid, else top
         code = torch.maximum(score, forced, out=score).clamp_(max=top).to(torch.int32)
-        at_most = _at_most(code)
-        count = at_most(top - 1)  # views passing level 10
-        keep = count >= int(min_views)
-        for j in range(DYNAMIC_LEVELS[0] - 1, min(views, top)):
-            keep |= at_most(j) >= j + 1  # level j + 1
+        keep, count = _dynamic_levels(code, int(min_views))
         agree = _AGREES.to(score.device, score.dtype).index_select(0, code.reshape(-1)).reshape(code.shape)
         chunks.append((chunk, (keep, count, *_averaged(trip, agree, count, world_from_pix[chunk.batch]))))
     fills = None
