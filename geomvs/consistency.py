@@ -512,22 +512,27 @@ def _to_world(world_from_pix: torch.Tensor, homogeneous: torch.Tensor) -> torch.
 
 
 def _averaged(
-    trip: _RoundTrip, agree: torch.Tensor, count: torch.Tensor, world_from_pix: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Mean depth `(B, n)` and mean world point `(B, 3, n)` over the reference and agreeing views.
+    trip: _RoundTrip, agree: torch.Tensor, count: torch.Tensor, world_from_pix: torch.Tensor | None, batch: slice
+) -> tuple[torch.Tensor, ...]:
+    """Mean depth `(b, n)` and mean world point `(b, 3, n)` over the reference and agreeing views.
 
-    ``agree`` `(B, S, n)` is 1 where a view agrees and 0 elsewhere, in the depth dtype.
+    ``agree`` `(b, S, n)` is 1 where a view agrees and 0 elsewhere, in the depth dtype; ``batch`` picks the
+    chunk's rows of ``world_from_pix`` `(B, 3, 4)`. Without ``world_from_pix`` only the mean depth is formed and
+    returned (a 1-tuple): a third of the sums.
     """
-    back, agree = trip.back, agree[:, :, None]
+    rows = slice(None) if world_from_pix is not None else slice(2, 3)
+    back, agree = trip.back[:, :, rows], agree[:, :, None]
     # Summed view after view: a reduction kernel may split the views between threads depending on n, and
     # the result must not depend on how the pixels were chunked or selected. Each step adds back * agree,
     # exact since agree is 0 or 1; addcmul forms no (B, S, 3, n) product.
     summed = back[:, 0] * agree[:, 0]
     for view in range(1, back.shape[1]):
-        summed = summed.addcmul_(back[:, view], agree[:, view])  # (B, 3, n)
-    mean = (summed + _homogeneous(trip.pixels, trip.depth)) / (count[:, None] + 1).to(trip.depth.dtype)
+        summed = summed.addcmul_(back[:, view], agree[:, view])  # (B, 3, n) or (B, 1, n)
+    mean = (summed + _homogeneous(trip.pixels, trip.depth)[:, rows]) / (count[:, None] + 1).to(trip.depth.dtype)
+    if world_from_pix is None:
+        return (mean[:, -1],)
     # The mean homogeneous pixel maps to the mean world point.
-    return mean[:, 2], _to_world(world_from_pix, mean)
+    return mean[:, 2], _to_world(world_from_pix[batch], mean)
 
 
 def _assembled(chunks: list[tuple[_Chunk, tuple[torch.Tensor, ...]]], fills: tuple[torch.Tensor, ...] | None):
@@ -546,16 +551,19 @@ def _assembled(chunks: list[tuple[_Chunk, tuple[torch.Tensor, ...]]], fills: tup
 
 
 def _unchecked(
-    ref_depth: torch.Tensor, world_from_pix: torch.Tensor, count_dtype: torch.dtype
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    ref_depth: torch.Tensor, world_from_pix: torch.Tensor | None, count_dtype: torch.dtype
+) -> tuple[torch.Tensor, ...]:
     """What a pixel left out by ``mask`` gets: no agreeing view, so its own depth and point.
 
     Returns:
-        The fills of the count `(B, N)` (zero), the mean depth `(B, N)` and the mean point `(B, 3, N)`.
+        The fills of the count `(B, N)` (zero), the mean depth `(B, N)` and, given ``world_from_pix``, the mean
+        point `(B, 3, N)`.
     """
     batch, height, width = ref_depth.shape
     depth = ref_depth.reshape(batch, 1, -1)
     count = torch.zeros(batch, height * width, dtype=count_dtype, device=ref_depth.device)
+    if world_from_pix is None:
+        return count, depth[:, 0]
     return count, depth[:, 0], _to_world(world_from_pix, _homogeneous(_flat_pixels(height, width, ref_depth), depth))
 
 
@@ -665,30 +673,45 @@ def geometric_consistency(
         ValueError: on mismatched shapes, non-floating or differing depth dtypes, a non-bool mask, or
             non-finite inputs.
     """
-    dims = _check_inputs(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics, mask)
-    world_from_pix = _world_from_pixels(ref_intrinsics, ref_extrinsics, ref_depth.dtype)
+    return _geometric(
+        ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics,
+        pixel_threshold=pixel_threshold, depth_threshold=depth_threshold, sampling=sampling, mask=mask, points=True,
+    )
+
+
+def _geometric(
+    *inputs: torch.Tensor,
+    pixel_threshold: float,
+    depth_threshold: float,
+    sampling: str,
+    mask: torch.Tensor | None,
+    points: bool,
+) -> GeometricConsistency:
+    """:func:`geometric_consistency` of its six tensors; ``points=False`` leaves the mean points out (``None``)."""
+    ref_depth, _, ref_intrinsics, ref_extrinsics = inputs[:4]
+    dims = _check_inputs(*inputs, mask)
+    world_from_pix = _world_from_pixels(ref_intrinsics, ref_extrinsics, ref_depth.dtype) if points else None
     count_dtype = _count_dtype(dims["S"])
     chunks = []
-    for chunk in _round_trips(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics,
-                              sampling, mask):
+    for chunk in _round_trips(*inputs, sampling, mask):
         dist, rel = _errors(chunk.trip)
         agree = dist < pixel_threshold
         agree &= rel < depth_threshold
         agree &= chunk.trip.valid
         count = agree.sum(dim=1, dtype=count_dtype)
         weight = agree.view(torch.uint8).to(ref_depth.dtype)  # as bytes: a bool cast is several times slower
-        chunks.append((chunk, (agree, count, *_averaged(chunk.trip, weight, count, world_from_pix[chunk.batch]))))
+        chunks.append((chunk, (agree, count, *_averaged(chunk.trip, weight, count, world_from_pix, chunk.batch))))
     fills = None
     if mask is not None:  # no view agrees with a pixel left out
         nothing = torch.zeros(dims["B"], dims["S"], dims["H"] * dims["W"], dtype=torch.bool, device=mask.device)
         fills = (nothing, *_unchecked(ref_depth, world_from_pix, count_dtype))
-    agree, count, mean_depth, points = _assembled(chunks, fills)
+    agree, count, mean_depth, *mean_points = _assembled(chunks, fills)
     batch, height, width = dims["B"], dims["H"], dims["W"]
     return GeometricConsistency(
         agree.reshape(batch, dims["S"], height, width),
         count.to(torch.int64).reshape(batch, height, width),
         mean_depth.reshape(batch, height, width),
-        points.transpose(1, 2).reshape(batch, height, width, 3),
+        mean_points[0].transpose(1, 2).reshape(batch, height, width, 3) if points else None,
     )
 
 
@@ -728,19 +751,29 @@ def filter_depth(
     Raises:
         ValueError: if ``min_views < 1``, or on bad inputs.
     """
+    return _filter_depth(
+        ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics,
+        min_views=min_views, pixel_threshold=pixel_threshold, depth_threshold=depth_threshold, sampling=sampling,
+        mask=mask, points=True,
+    )
+
+
+@full_precision
+def _filter_depth(
+    *inputs: torch.Tensor,
+    min_views: int,
+    pixel_threshold: float,
+    depth_threshold: float,
+    sampling: str,
+    mask: torch.Tensor | None,
+    points: bool,
+) -> FilteredDepth:
+    """:func:`filter_depth` of its six tensors; ``points=False`` leaves the mean points out (``None``)."""
     if int(min_views) < 1:
         raise ValueError(f"min_views: expected at least 1, got {min_views}")
-    result = geometric_consistency(
-        ref_depth,
-        src_depths,
-        ref_intrinsics,
-        ref_extrinsics,
-        src_intrinsics,
-        src_extrinsics,
-        pixel_threshold=pixel_threshold,
-        depth_threshold=depth_threshold,
-        sampling=sampling,
-        mask=mask,
+    result = _geometric(
+        *inputs,
+        pixel_threshold=pixel_threshold, depth_threshold=depth_threshold, sampling=sampling, mask=mask, points=points,
     )
     kept = result.num_consistent >= int(min_views)
     return FilteredDepth(kept, result.depth, result.points, result.num_consistent)
@@ -787,15 +820,30 @@ def dynamic_consistency(
     Raises:
         ValueError: if ``min_views < 1``, or on bad inputs.
     """
+    return _dynamic(
+        ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics,
+        min_views=min_views, sampling=sampling, mask=mask, points=True,
+    )
+
+
+@full_precision
+def _dynamic(
+    *inputs: torch.Tensor,
+    min_views: int,
+    sampling: str,
+    mask: torch.Tensor | None,
+    points: bool,
+) -> FilteredDepth:
+    """:func:`dynamic_consistency` of its six tensors; ``points=False`` leaves the mean points out (``None``)."""
+    ref_depth, _, ref_intrinsics, ref_extrinsics = inputs[:4]
     if int(min_views) < 1:
         raise ValueError(f"min_views: expected at least 1, got {min_views}")
-    dims = _check_inputs(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics, mask)
+    dims = _check_inputs(*inputs, mask)
     batch, height, width = dims["B"], dims["H"], dims["W"]
     top = DYNAMIC_LEVELS[-1]
-    world_from_pix = _world_from_pixels(ref_intrinsics, ref_extrinsics, ref_depth.dtype)
+    world_from_pix = _world_from_pixels(ref_intrinsics, ref_extrinsics, ref_depth.dtype) if points else None
     chunks = []
-    for chunk in _round_trips(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics,
-                              sampling, mask):
+    for chunk in _round_trips(*inputs, sampling, mask):
         trip = chunk.trip
         # Level i passes iff 4 dist < i and 1300 rel < i, i.e. iff floor(max(4 dist, 1300 rel)) <= i - 1:
         # one integer code per view, forced to `top` (passes no level) where invalid, then clamped there.
@@ -809,15 +857,15 @@ def dynamic_consistency(
         code = torch.maximum(score, forced, out=score).clamp_(max=top).to(torch.int32)
         keep, count = _dynamic_levels(code, int(min_views))
         agree = _AGREES.to(score.device, score.dtype).index_select(0, code.reshape(-1)).reshape(code.shape)
-        chunks.append((chunk, (keep, count, *_averaged(trip, agree, count, world_from_pix[chunk.batch]))))
+        chunks.append((chunk, (keep, count, *_averaged(trip, agree, count, world_from_pix, chunk.batch))))
     fills = None
     if mask is not None:  # a pixel left out is not kept
         fills = (torch.zeros(batch, height * width, dtype=torch.bool, device=mask.device),
                  *_unchecked(ref_depth, world_from_pix, torch.int64))
-    keep, count, mean_depth, points = _assembled(chunks, fills)
+    keep, count, mean_depth, *mean_points = _assembled(chunks, fills)
     return FilteredDepth(
         keep.reshape(batch, height, width),
         mean_depth.reshape(batch, height, width),
-        points.transpose(1, 2).reshape(batch, height, width, 3),
+        mean_points[0].transpose(1, 2).reshape(batch, height, width, 3) if points else None,
         count.to(torch.int64).reshape(batch, height, width),
     )

@@ -24,7 +24,7 @@ import torch
 from geomvs._optional import progress_bar
 from geomvs.cameras import projection_matrix
 from geomvs.checks import check_shapes
-from geomvs.consistency import FilteredDepth, _check_sampling, dynamic_consistency, filter_depth
+from geomvs.consistency import FilteredDepth, _check_sampling, _dynamic, _filter_depth
 from geomvs.io.ply import write_ply
 from geomvs.precision import at_least_float32
 
@@ -190,13 +190,15 @@ def _fuse_one(
     # nothing. With confident_only the photometric mask's rejects are left out too (their geo mask is False).
     checked = (ref.depth > 0) & photo if confident_only else ref.depth > 0
     check = None if bool(checked.all()) else checked[None]
+    # Points along the rays need only the mean depths: the checks skip the mean points.
+    with_points = average == "points"
     if method == "geometric":
-        result: FilteredDepth = filter_depth(
+        result: FilteredDepth = _filter_depth(
             *args, min_views=min_views, pixel_threshold=pixel_threshold, depth_threshold=depth_threshold,
-            sampling=sampling, mask=check,
+            sampling=sampling, mask=check, points=with_points,
         )
     else:
-        result = dynamic_consistency(*args, min_views=min_views, sampling=sampling, mask=check)
+        result = _dynamic(*args, min_views=min_views, sampling=sampling, mask=check, points=with_points)
     geo = result.mask[0]
     mask = geo & photo
     index = mask.reshape(-1).nonzero()[:, 0]

@@ -655,6 +655,26 @@ def test_chunked_round_trips_equal_one_pass(check, monkeypatch):
     _assert_same(rep_chunked, rep)
 
 
+@pytest.mark.parametrize("check", ["filter", "dynamic"])
+@pytest.mark.parametrize("masked", [False, True])
+def test_depth_only_checks_are_the_full_ones_bit_for_bit(check, masked):
+    # Fusion along the rays asks the checks for no mean points (the private points=False): the rest is the same.
+    import geomvs.consistency as consistency
+
+    args = _two_references()
+    mask = torch.rand(2, 24, 32, generator=torch.Generator().manual_seed(3)) < 0.7 if masked else None
+    if check == "filter":
+        full = filter_depth(*args, min_views=2, mask=mask)
+        lean = consistency._filter_depth(*args, min_views=2, pixel_threshold=1.0, depth_threshold=0.01,
+                                         sampling="bilinear", mask=mask, points=False)
+    else:
+        full = dynamic_consistency(*args, min_views=2, mask=mask)
+        lean = consistency._dynamic(*args, min_views=2, sampling="bilinear", mask=mask, points=False)
+    assert lean.points is None and full.mask.any() and not full.mask.all()
+    for name in ("mask", "depth", "num_consistent"):
+        assert torch.equal(getattr(lean, name), getattr(full, name)), name
+
+
 def test_mask_gradcheck():
     _, depths, k, e = _scene(3, 6, 8)
     ref_depth, src_depths, *cameras = _split(_noisy(depths, 0.0005), k, e, 0, [1, 2])
