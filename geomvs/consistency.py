@@ -401,8 +401,10 @@ def _round_trip(
         # it > 0 (a difference of distinct floats is never rounded to zero): one more term of `positive`.
         bound = grid.detach().abs()
         bound = torch.maximum(bound[:, :, 0], bound[:, :, 1], out=bound[:, :, 0])
-        positive = torch.minimum(bound.neg_().add_(1 + 33 * torch.finfo(dtype).eps), src_z)
+        positive = torch.minimum(bound.neg_().add_(1 + 33 * torch.finfo(dtype).eps), src_z.detach())
         inside = depth > 0
+        # Dead from here: freed now, their blocks serve the next allocations while still in cache.
+        del ref_h, fwd, src_z, bound
         sampled = F.grid_sample(
             src_depths.reshape(batch * views, 1, src_h, src_w),
             grid.reshape(batch * views, 2, 1, -1).permute(0, 2, 3, 1),
@@ -414,9 +416,11 @@ def _round_trip(
     # (x' d', y' d', d') = R_back @ (t_x, t_y, 1) * d_src + shift.
     rotated = torch.bmm(maps.back_rot, grid.reshape(batch * views, 2, -1)).add_(maps.back_col)
     back = torch.addcmul(maps.back_shift, rotated, sampled).reshape(batch, views, 3, -1)
+    del rotated
     sampled = sampled.reshape(batch, views, -1)
     # No NaN reaches the minimum from finite inputs, so "> 0" rejects exactly what the comparisons did.
-    valid = torch.minimum(torch.minimum(positive, sampled.detach()), back[:, :, 2].detach()) > 0
+    positive = torch.minimum(positive, sampled.detach(), out=positive)
+    valid = torch.minimum(positive, back[:, :, 2].detach(), out=positive) > 0
     valid &= inside
     return _RoundTrip(depth, pixels, grid, sampled, back, valid)
 
@@ -458,8 +462,6 @@ _GROUP_VIEWS = _FIELD_TOP - 1  # 15: views summed into one word
 _CUMULATIVE = torch.tensor(
     [sum(1 << (_FIELD_BITS * j) for j in range(code, DYNAMIC_LEVELS[-1])) for code in range(DYNAMIC_LEVELS[-1] + 1)]
 )
-# 1 for the codes that pass level 10, the averaging weights.
-_AGREES = torch.tensor([1.0] * DYNAMIC_LEVELS[-1] + [0.0])
 
 
 def _field(word: torch.Tensor, j: int) -> torch.Tensor:
@@ -847,16 +849,19 @@ def _dynamic(
         trip = chunk.trip
         # Level i passes iff 4 dist < i and 1300 rel < i, i.e. iff floor(max(4 dist, 1300 rel)) <= i - 1:
         # one integer code per view, forced to `top` (passes no level) where invalid, then clamped there.
-        # The thresholds grow with i, so passing a level implies passing all the higher ones. The forcing is a
-        # float maximum with 0 or `top`, after the garbage NaN that an invalid view may hold is replaced:
-        # masked_fill, where and fmax are several times slower on CPU, and so are casts from bool and into
-        # uint8 (measured), hence the bytes and int32.
+        # The thresholds grow with i, so passing a level implies passing all the higher ones. The forcing divides
+        # by the 0/1 validity: an invalid view becomes inf or NaN (as may its garbage), and both become `top`.
+        # masked_fill and where are several times slower on CPU, and so are casts from bool and into uint8
+        # (measured), hence the bytes and int32.
         dist, scaled_rel = _errors(trip, depth_scale=1300.0)
-        score = torch.maximum(dist.mul_(4), scaled_rel, out=dist).nan_to_num_(nan=top)
-        forced = trip.valid.view(torch.uint8).to(score.dtype).mul_(-top).add_(top)  # 0 where valid, else top
-        code = torch.maximum(score, forced, out=score).clamp_(max=top).to(torch.int32)
+        score = torch.maximum(dist.mul_(4), scaled_rel, out=dist)
+        score = score.div_(trip.valid.view(torch.uint8).to(score.dtype)).nan_to_num_(nan=top, posinf=top, neginf=top)
+        score = score.clamp_(max=top)
+        code = score.to(torch.int32)
         keep, count = _dynamic_levels(code, int(min_views))
-        agree = _AGREES.to(score.device, score.dtype).index_select(0, code.reshape(-1)).reshape(code.shape)
+        # The averaging weight, 1 where code < top: top - score is 0 there only, and in (0, 1] once clamped
+        # elsewhere (a difference of distinct floats is never 0), so its ceiling is the 0/1 weight.
+        agree = torch.sub(top, score).clamp_(max=1).ceil_()
         chunks.append((chunk, (keep, count, *_averaged(trip, agree, count, world_from_pix, chunk.batch))))
     fills = None
     if mask is not None:  # a pixel left out is not kept
