@@ -418,7 +418,7 @@ def _round_trip(
     back = torch.addcmul(maps.back_shift, rotated, sampled).reshape(batch, views, 3, -1)
     del rotated
     sampled = sampled.reshape(batch, views, -1)
-    # No NaN reaches the minimum from finite inputs, so "> 0" rejects exactly what the comparisons did.
+    # The same mask as one "> 0" per term: a NaN term makes the minimum NaN, and NaN > 0 is False either way.
     positive = torch.minimum(positive, sampled.detach(), out=positive)
     valid = torch.minimum(positive, back[:, :, 2].detach(), out=positive) > 0
     valid &= inside
