@@ -368,6 +368,8 @@ def _round_trip(
     batch, views, src_h, src_w = src_depths.shape
     dtype = depth.dtype
     tiny = torch.finfo(dtype).tiny
+    # valid needs positive src_z, sampled and back_z: their minimum is tested once, a comparison into bool
+    # costing several times a float minimum on CPU (measured). `positive` gathers what the branch adds to it.
     if maps.official is not None:
         # OpenCV rounds pixel coordinates, so they are computed as the official numpy code computes its
         # cv2.remap maps: its float32 camera matrices applied in float64, handed over as float32 (float32
@@ -382,9 +384,8 @@ def _round_trip(
         sampled, tapped = _remap_opencv(src_depths.reshape(batch * views, src_h, src_w),
                                         xy.reshape(batch * views, 2, -1).float())
         sampled = sampled[:, None]
-        src_z = src_z.to(dtype)
+        positive = src_z.to(dtype)
         inside = tapped.reshape(batch, views, -1)
-        inside &= src_z > 0
         inside &= depth > 0
         grid = (xy * torch.tensor(maps.grid_scale, dtype=work, device=depth.device)[:, None] - 1).to(dtype)
     else:
@@ -392,15 +393,18 @@ def _round_trip(
         fwd = torch.bmm(maps.fwd, ref_h).reshape(batch, views, 3, -1)  # one GEMM for all source views
         src_z = fwd[:, :, 2]
         # Behind the camera the quotient is meaningless but must stay finite (CUDA reads a NaN grid as
-        # pixel 0): the clamps keep it finite and off the image, and `inside` drops it anyway.
-        grid = (fwd[:, :, :2] / src_z.clamp(min=tiny)[:, :, None]).clamp(-2.0, 2.0)
+        # pixel 0): the clamps keep it finite and off the image, and `positive` drops it anyway.
+        grid = (fwd[:, :, :2] / src_z.clamp(min=tiny)[:, :, None]).clamp_(-2.0, 2.0)
         # A few ulps of slack keep pixel centres that land exactly on the border (a source camera equal to
         # the reference, say) inside despite rounding; bilinear weights there are ~1e-6 off the border.
-        edge = 1 + 32 * torch.finfo(dtype).eps
+        # Inside is max(|t_x|, |t_y|) <= 1 + 32 eps, i.e. < 1 + 33 eps (the next float), i.e. 1 + 33 eps minus
+        # it > 0 (a difference of distinct floats is never rounded to zero): one more term of `positive`.
         bound = grid.detach().abs()
-        inside = torch.maximum(bound[:, :, 0], bound[:, :, 1], out=bound[:, :, 0]) <= edge
-        inside &= src_z > 0
-        inside &= depth > 0
+        bound = torch.maximum(bound[:, :, 0], bound[:, :, 1], out=bound[:, :, 0])
+        positive = torch.minimum(bound.neg_().add_(1 + 33 * torch.finfo(dtype).eps), src_z.detach())
+        inside = depth > 0
+        # Dead from here: freed now, their blocks serve the next allocations while still in cache.
+        del ref_h, fwd, src_z, bound
         sampled = F.grid_sample(
             src_depths.reshape(batch * views, 1, src_h, src_w),
             grid.reshape(batch * views, 2, 1, -1).permute(0, 2, 3, 1),
@@ -410,12 +414,14 @@ def _round_trip(
         ).reshape(batch * views, 1, -1)
 
     # (x' d', y' d', d') = R_back @ (t_x, t_y, 1) * d_src + shift.
-    rotated = torch.bmm(maps.back_rot, grid.reshape(batch * views, 2, -1)) + maps.back_col
+    rotated = torch.bmm(maps.back_rot, grid.reshape(batch * views, 2, -1)).add_(maps.back_col)
     back = torch.addcmul(maps.back_shift, rotated, sampled).reshape(batch, views, 3, -1)
+    del rotated
     sampled = sampled.reshape(batch, views, -1)
-    valid = inside
-    valid &= sampled > 0
-    valid &= back[:, :, 2] > 0
+    # The same mask as one "> 0" per term: a NaN term makes the minimum NaN, and NaN > 0 is False either way.
+    positive = torch.minimum(positive, sampled.detach(), out=positive)
+    valid = torch.minimum(positive, back[:, :, 2].detach(), out=positive) > 0
+    valid &= inside
     return _RoundTrip(depth, pixels, grid, sampled, back, valid)
 
 
@@ -429,8 +435,8 @@ def _errors(trip: _RoundTrip, *, depth_scale: float = 1.0) -> tuple[torch.Tensor
     back, depth = trip.back.detach(), trip.depth.detach()
     back_z = back[:, :, 2]
     tiny = torch.finfo(depth.dtype).tiny
-    offset = back[:, :, :2] / back_z.clamp(min=tiny)[:, :, None]
-    offset -= trip.pixels
+    # -(u, v) + (x' d', y' d') / d' in one pass: the same quotient and the same rounded difference.
+    offset = torch.addcdiv(-trip.pixels, back[:, :, :2], back_z.clamp(min=tiny)[:, :, None])
     dist = torch.hypot(offset[:, :, 0], offset[:, :, 1])
     rel = back_z - depth
     # One division per pixel instead of per pixel and view.
@@ -441,6 +447,54 @@ def _errors(trip: _RoundTrip, *, depth_scale: float = 1.0) -> tuple[torch.Tensor
 def _count_dtype(views: int) -> torch.dtype:
     """The narrowest integer type that counts up to ``views``: reductions into uint8 are much faster."""
     return torch.uint8 if views < 256 else torch.int64
+
+
+# The dynamic levels as integer arithmetic on packed counts (a "SIMD within a register" trick). A view with
+# level code c adds _CUMULATIVE[c], whose 5-bit field j (j = 0 .. 9) is 1 when c <= j: summed over up to 15
+# views, field j holds the number of views with code <= j, i.e. passing level j + 1. Adding 16 - (j + 1) to
+# field j sets its top bit (16) exactly when that number reaches j + 1, without carrying into field j + 1
+# (at most 15 + 14 < 32): every level's test in one addition and one mask. A gather and a sum over the views
+# and a few operations per pixel replace a histogram scatter and a loop over the levels, several times
+# slower (measured).
+_FIELD_BITS = 5
+_FIELD_TOP = 1 << (_FIELD_BITS - 1)  # 16: the top bit of a field
+_GROUP_VIEWS = _FIELD_TOP - 1  # 15: views summed into one word
+_CUMULATIVE = torch.tensor(
+    [sum(1 << (_FIELD_BITS * j) for j in range(code, DYNAMIC_LEVELS[-1])) for code in range(DYNAMIC_LEVELS[-1] + 1)]
+)
+
+
+def _field(word: torch.Tensor, j: int) -> torch.Tensor:
+    return (word >> (_FIELD_BITS * j)) & (2**_FIELD_BITS - 1)
+
+
+def _dynamic_levels(code: torch.Tensor, min_views: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pixels kept by the dynamic rule, and the views passing level 10, of level codes `(B, S, n)` int32 in [0, 10].
+
+    Returns:
+        keep `(B, n)` bool and count `(B, n)` int64.
+    """
+    views, top = code.shape[1], DYNAMIC_LEVELS[-1]
+    table = _CUMULATIVE.to(code.device)
+    words = [
+        table.index_select(0, group.reshape(-1)).reshape(group.shape).sum(dim=1)
+        for group in code.split(_GROUP_VIEWS, dim=1)
+    ]
+    if len(words) == 1:
+        word = words[0]
+        count = _field(word, top - 1)
+    else:
+        # Fields summed over the groups, then packed again at most 15: the tests need no more (j + 1 <= 10).
+        fields = [sum(_field(w, j) for w in words) for j in range(top)]
+        count = fields[-1]
+        word = sum(f.clamp(max=_GROUP_VIEWS) << (_FIELD_BITS * j) for j, f in enumerate(fields))
+    # Level j + 1 for 2 <= j + 1 <= min(S, 10): field j >= j + 1.
+    levels = range(DYNAMIC_LEVELS[0] - 1, min(views, top))
+    offset = sum((_FIELD_TOP - (j + 1)) << (_FIELD_BITS * j) for j in levels)
+    tops = sum(_FIELD_TOP << (_FIELD_BITS * j) for j in levels)
+    keep = ((word + offset) & tops).bool()
+    keep |= count >= min_views
+    return keep, count
 
 
 def _world_from_pixels(intrinsics: torch.Tensor, extrinsics: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
@@ -460,18 +514,27 @@ def _to_world(world_from_pix: torch.Tensor, homogeneous: torch.Tensor) -> torch.
 
 
 def _averaged(
-    trip: _RoundTrip, agree: torch.Tensor, count: torch.Tensor, world_from_pix: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Mean depth `(B, n)` and mean world point `(B, 3, n)` over the reference and agreeing views."""
-    weighted = trip.back * agree.to(trip.depth.dtype)[:, :, None]  # (B, S, 3, n)
+    trip: _RoundTrip, agree: torch.Tensor, count: torch.Tensor, world_from_pix: torch.Tensor | None, batch: slice
+) -> tuple[torch.Tensor, ...]:
+    """Mean depth `(b, n)` and mean world point `(b, 3, n)` over the reference and agreeing views.
+
+    ``agree`` `(b, S, n)` is 1 where a view agrees and 0 elsewhere, in the depth dtype; ``batch`` picks the
+    chunk's rows of ``world_from_pix`` `(B, 3, 4)`. Without ``world_from_pix`` only the mean depth is formed and
+    returned (a 1-tuple): a third of the sums.
+    """
+    rows = slice(None) if world_from_pix is not None else slice(2, 3)
+    back, agree = trip.back[:, :, rows], agree[:, :, None]
     # Summed view after view: a reduction kernel may split the views between threads depending on n, and
-    # the result must not depend on how the pixels were chunked or selected.
-    summed = weighted[:, 0]
-    for view in range(1, weighted.shape[1]):
-        summed = summed + weighted[:, view]  # (B, 3, n)
-    mean = (summed + _homogeneous(trip.pixels, trip.depth)) / (count[:, None] + 1).to(trip.depth.dtype)
+    # the result must not depend on how the pixels were chunked or selected. Each step adds back * agree,
+    # exact since agree is 0 or 1; addcmul forms no (B, S, 3, n) product.
+    summed = back[:, 0] * agree[:, 0]
+    for view in range(1, back.shape[1]):
+        summed = summed.addcmul_(back[:, view], agree[:, view])  # (B, 3, n) or (B, 1, n)
+    mean = (summed + _homogeneous(trip.pixels, trip.depth)[:, rows]) / (count[:, None] + 1).to(trip.depth.dtype)
+    if world_from_pix is None:
+        return (mean[:, -1],)
     # The mean homogeneous pixel maps to the mean world point.
-    return mean[:, 2], _to_world(world_from_pix, mean)
+    return mean[:, 2], _to_world(world_from_pix[batch], mean)
 
 
 def _assembled(chunks: list[tuple[_Chunk, tuple[torch.Tensor, ...]]], fills: tuple[torch.Tensor, ...] | None):
@@ -490,16 +553,19 @@ def _assembled(chunks: list[tuple[_Chunk, tuple[torch.Tensor, ...]]], fills: tup
 
 
 def _unchecked(
-    ref_depth: torch.Tensor, world_from_pix: torch.Tensor, count_dtype: torch.dtype
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    ref_depth: torch.Tensor, world_from_pix: torch.Tensor | None, count_dtype: torch.dtype
+) -> tuple[torch.Tensor, ...]:
     """What a pixel left out by ``mask`` gets: no agreeing view, so its own depth and point.
 
     Returns:
-        The fills of the count `(B, N)` (zero), the mean depth `(B, N)` and the mean point `(B, 3, N)`.
+        The fills of the count `(B, N)` (zero), the mean depth `(B, N)` and, given ``world_from_pix``, the mean
+        point `(B, 3, N)`.
     """
     batch, height, width = ref_depth.shape
     depth = ref_depth.reshape(batch, 1, -1)
     count = torch.zeros(batch, height * width, dtype=count_dtype, device=ref_depth.device)
+    if world_from_pix is None:
+        return count, depth[:, 0]
     return count, depth[:, 0], _to_world(world_from_pix, _homogeneous(_flat_pixels(height, width, ref_depth), depth))
 
 
@@ -609,29 +675,45 @@ def geometric_consistency(
         ValueError: on mismatched shapes, non-floating or differing depth dtypes, a non-bool mask, or
             non-finite inputs.
     """
-    dims = _check_inputs(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics, mask)
-    world_from_pix = _world_from_pixels(ref_intrinsics, ref_extrinsics, ref_depth.dtype)
+    return _geometric(
+        ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics,
+        pixel_threshold=pixel_threshold, depth_threshold=depth_threshold, sampling=sampling, mask=mask, points=True,
+    )
+
+
+def _geometric(
+    *inputs: torch.Tensor,
+    pixel_threshold: float,
+    depth_threshold: float,
+    sampling: str,
+    mask: torch.Tensor | None,
+    points: bool,
+) -> GeometricConsistency:
+    """:func:`geometric_consistency` of its six tensors; ``points=False`` leaves the mean points out (``None``)."""
+    ref_depth, _, ref_intrinsics, ref_extrinsics = inputs[:4]
+    dims = _check_inputs(*inputs, mask)
+    world_from_pix = _world_from_pixels(ref_intrinsics, ref_extrinsics, ref_depth.dtype) if points else None
     count_dtype = _count_dtype(dims["S"])
     chunks = []
-    for chunk in _round_trips(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics,
-                              sampling, mask):
+    for chunk in _round_trips(*inputs, sampling, mask):
         dist, rel = _errors(chunk.trip)
         agree = dist < pixel_threshold
         agree &= rel < depth_threshold
         agree &= chunk.trip.valid
         count = agree.sum(dim=1, dtype=count_dtype)
-        chunks.append((chunk, (agree, count, *_averaged(chunk.trip, agree, count, world_from_pix[chunk.batch]))))
+        weight = agree.view(torch.uint8).to(ref_depth.dtype)  # as bytes: a bool cast is several times slower
+        chunks.append((chunk, (agree, count, *_averaged(chunk.trip, weight, count, world_from_pix, chunk.batch))))
     fills = None
     if mask is not None:  # no view agrees with a pixel left out
         nothing = torch.zeros(dims["B"], dims["S"], dims["H"] * dims["W"], dtype=torch.bool, device=mask.device)
         fills = (nothing, *_unchecked(ref_depth, world_from_pix, count_dtype))
-    agree, count, mean_depth, points = _assembled(chunks, fills)
+    agree, count, mean_depth, *mean_points = _assembled(chunks, fills)
     batch, height, width = dims["B"], dims["H"], dims["W"]
     return GeometricConsistency(
         agree.reshape(batch, dims["S"], height, width),
         count.to(torch.int64).reshape(batch, height, width),
         mean_depth.reshape(batch, height, width),
-        points.transpose(1, 2).reshape(batch, height, width, 3),
+        mean_points[0].transpose(1, 2).reshape(batch, height, width, 3) if points else None,
     )
 
 
@@ -671,19 +753,29 @@ def filter_depth(
     Raises:
         ValueError: if ``min_views < 1``, or on bad inputs.
     """
+    return _filter_depth(
+        ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics,
+        min_views=min_views, pixel_threshold=pixel_threshold, depth_threshold=depth_threshold, sampling=sampling,
+        mask=mask, points=True,
+    )
+
+
+@full_precision
+def _filter_depth(
+    *inputs: torch.Tensor,
+    min_views: int,
+    pixel_threshold: float,
+    depth_threshold: float,
+    sampling: str,
+    mask: torch.Tensor | None,
+    points: bool,
+) -> FilteredDepth:
+    """:func:`filter_depth` of its six tensors; ``points=False`` leaves the mean points out (``None``)."""
     if int(min_views) < 1:
         raise ValueError(f"min_views: expected at least 1, got {min_views}")
-    result = geometric_consistency(
-        ref_depth,
-        src_depths,
-        ref_intrinsics,
-        ref_extrinsics,
-        src_intrinsics,
-        src_extrinsics,
-        pixel_threshold=pixel_threshold,
-        depth_threshold=depth_threshold,
-        sampling=sampling,
-        mask=mask,
+    result = _geometric(
+        *inputs,
+        pixel_threshold=pixel_threshold, depth_threshold=depth_threshold, sampling=sampling, mask=mask, points=points,
     )
     kept = result.num_consistent >= int(min_views)
     return FilteredDepth(kept, result.depth, result.points, result.num_consistent)
@@ -730,43 +822,55 @@ def dynamic_consistency(
     Raises:
         ValueError: if ``min_views < 1``, or on bad inputs.
     """
+    return _dynamic(
+        ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics,
+        min_views=min_views, sampling=sampling, mask=mask, points=True,
+    )
+
+
+@full_precision
+def _dynamic(
+    *inputs: torch.Tensor,
+    min_views: int,
+    sampling: str,
+    mask: torch.Tensor | None,
+    points: bool,
+) -> FilteredDepth:
+    """:func:`dynamic_consistency` of its six tensors; ``points=False`` leaves the mean points out (``None``)."""
+    ref_depth, _, ref_intrinsics, ref_extrinsics = inputs[:4]
     if int(min_views) < 1:
         raise ValueError(f"min_views: expected at least 1, got {min_views}")
-    dims = _check_inputs(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics, mask)
-    batch, views, height, width = dims["B"], dims["S"], dims["H"], dims["W"]
+    dims = _check_inputs(*inputs, mask)
+    batch, height, width = dims["B"], dims["H"], dims["W"]
     top = DYNAMIC_LEVELS[-1]
-    count_dtype = _count_dtype(views)
-    world_from_pix = _world_from_pixels(ref_intrinsics, ref_extrinsics, ref_depth.dtype)
+    world_from_pix = _world_from_pixels(ref_intrinsics, ref_extrinsics, ref_depth.dtype) if points else None
     chunks = []
-    for chunk in _round_trips(ref_depth, src_depths, ref_intrinsics, ref_extrinsics, src_intrinsics, src_extrinsics,
-                              sampling, mask):
+    for chunk in _round_trips(*inputs, sampling, mask):
         trip = chunk.trip
         # Level i passes iff 4 dist < i and 1300 rel < i, i.e. iff floor(max(4 dist, 1300 rel)) <= i - 1:
-        # one integer code per view, clamped to `top` (passes no level) and forced there where invalid.
-        # The thresholds grow with i, so passing a level implies passing all the higher ones.
+        # one integer code per view, forced to `top` (passes no level) where invalid, then clamped there.
+        # The thresholds grow with i, so passing a level implies passing all the higher ones. The forcing divides
+        # by the 0/1 validity: an invalid view becomes inf or NaN (as may its garbage), and both become `top`.
+        # masked_fill and where are several times slower on CPU, and so are casts from bool and into uint8
+        # (measured), hence the bytes and int32.
         dist, scaled_rel = _errors(trip, depth_scale=1300.0)
-        code = torch.maximum(dist.mul_(4), scaled_rel, out=dist).clamp_(max=top).to(torch.uint8)
-        code.masked_fill_(~trip.valid, top)
-        histogram = torch.zeros(code.shape[0], top + 1, code.shape[-1], dtype=count_dtype, device=code.device)
-        histogram.scatter_add_(1, code.long(), torch.ones((), dtype=count_dtype, device=code.device).expand(code.shape))
-        # Running sum over codes: at_most = #views with code <= j, i.e. passing level j + 1.
-        at_most = histogram[:, 0]
-        keep = torch.zeros_like(at_most, dtype=torch.bool)
-        for j in range(1, top):
-            at_most = at_most + histogram[:, j]
-            if DYNAMIC_LEVELS[0] <= j + 1 <= min(views, top):
-                keep |= at_most >= j + 1
-        count = at_most  # views passing level 10
-        keep |= count >= int(min_views)
-        chunks.append((chunk, (keep, count, *_averaged(trip, code < top, count, world_from_pix[chunk.batch]))))
+        score = torch.maximum(dist.mul_(4), scaled_rel, out=dist)
+        score = score.div_(trip.valid.view(torch.uint8).to(score.dtype)).nan_to_num_(nan=top, posinf=top, neginf=top)
+        score = score.clamp_(max=top)
+        code = score.to(torch.int32)
+        keep, count = _dynamic_levels(code, int(min_views))
+        # The averaging weight, 1 where code < top: top - score is 0 there only, and in (0, 1] once clamped
+        # elsewhere (a difference of distinct floats is never 0), so its ceiling is the 0/1 weight.
+        agree = torch.sub(top, score).clamp_(max=1).ceil_()
+        chunks.append((chunk, (keep, count, *_averaged(trip, agree, count, world_from_pix, chunk.batch))))
     fills = None
     if mask is not None:  # a pixel left out is not kept
         fills = (torch.zeros(batch, height * width, dtype=torch.bool, device=mask.device),
-                 *_unchecked(ref_depth, world_from_pix, count_dtype))
-    keep, count, mean_depth, points = _assembled(chunks, fills)
+                 *_unchecked(ref_depth, world_from_pix, torch.int64))
+    keep, count, mean_depth, *mean_points = _assembled(chunks, fills)
     return FilteredDepth(
         keep.reshape(batch, height, width),
         mean_depth.reshape(batch, height, width),
-        points.transpose(1, 2).reshape(batch, height, width, 3),
+        mean_points[0].transpose(1, 2).reshape(batch, height, width, 3) if points else None,
         count.to(torch.int64).reshape(batch, height, width),
     )

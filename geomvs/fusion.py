@@ -24,7 +24,7 @@ import torch
 from geomvs._optional import progress_bar
 from geomvs.cameras import projection_matrix
 from geomvs.checks import check_shapes
-from geomvs.consistency import FilteredDepth, _check_sampling, dynamic_consistency, filter_depth
+from geomvs.consistency import FilteredDepth, _check_sampling, _dynamic, _filter_depth
 from geomvs.io.ply import write_ply
 from geomvs.precision import at_least_float32
 
@@ -130,7 +130,7 @@ def _colors(image: torch.Tensor | None, index: torch.Tensor) -> np.ndarray:
     if image is None:
         return np.full((len(index), 3), 255, dtype=np.uint8)
     # Channel-planar (3, M) until the end: elementwise kernels over transposed (M, 3) views are several times slower.
-    picked = image.reshape(3, -1)[:, index]
+    picked = image.reshape(3, -1).index_select(1, index)  # several times faster than [:, index] (measured)
     if picked.dtype != torch.uint8:
         picked = picked.clamp(0, 1).mul_(255).round_().to(torch.uint8)
     return picked.T.cpu().numpy()
@@ -190,20 +190,22 @@ def _fuse_one(
     # nothing. With confident_only the photometric mask's rejects are left out too (their geo mask is False).
     checked = (ref.depth > 0) & photo if confident_only else ref.depth > 0
     check = None if bool(checked.all()) else checked[None]
+    # Points along the rays need only the mean depths: the checks skip the mean points.
+    with_points = average == "points"
     if method == "geometric":
-        result: FilteredDepth = filter_depth(
+        result: FilteredDepth = _filter_depth(
             *args, min_views=min_views, pixel_threshold=pixel_threshold, depth_threshold=depth_threshold,
-            sampling=sampling, mask=check,
+            sampling=sampling, mask=check, points=with_points,
         )
     else:
-        result = dynamic_consistency(*args, min_views=min_views, sampling=sampling, mask=check)
+        result = _dynamic(*args, min_views=min_views, sampling=sampling, mask=check, points=with_points)
     geo = result.mask[0]
     mask = geo & photo
     index = mask.reshape(-1).nonzero()[:, 0]
     if average == "depth":
-        points = _lift(index, result.depth.reshape(-1)[index], ref.intrinsics, ref.extrinsics, width)
+        points = _lift(index, result.depth.reshape(-1).index_select(0, index), ref.intrinsics, ref.extrinsics, width)
     else:
-        points = result.points.reshape(-1, 3)[index]
+        points = result.points.reshape(-1, 3).index_select(0, index)
     return FusedView(
         view_id,
         points.detach().to(torch.float32).cpu().numpy(),

@@ -373,11 +373,14 @@ def _naive_dynamic(args, thres_view):
     return mask, depth, points, count10
 
 
-@pytest.mark.parametrize("views,thres_view,sigma", [(3, 3, 0.002), (5, 2, 0.003), (10, 3, 0.002), (10, 5, 0.004)])
+# 17 sources: more views than one 4-bit field of the level counts holds (15), so they are counted in two groups.
+@pytest.mark.parametrize(
+    "views,thres_view,sigma", [(3, 3, 0.002), (5, 2, 0.003), (10, 3, 0.002), (10, 5, 0.004), (17, 12, 0.003)]
+)
 def test_dynamic_matches_naive_loop(views, thres_view, sigma):
-    _, depths, k, e = _scene(11, 12, 16)
+    _, depths, k, e = _scene(max(11, views + 1), 12, 16)
     noisy = _noisy(depths, sigma, seed=views)
-    args = _split(noisy, k, e, 5, [j for j in range(11) if j != 5][:views])
+    args = _split(noisy, k, e, 5, [j for j in range(len(depths)) if j != 5][:views])
     out = dynamic_consistency(*args, min_views=thres_view)
     mask, depth, points, count10 = _naive_dynamic(args, thres_view)
     assert 0.05 < mask.mean() < 0.95  # the noise puts pixels on both sides
@@ -650,6 +653,26 @@ def test_chunked_round_trips_equal_one_pass(check, monkeypatch):
     monkeypatch.setattr(consistency, "_CHUNK_VALUES", 4 * 50)
     rep_chunked = reproject_depth(*args)
     _assert_same(rep_chunked, rep)
+
+
+@pytest.mark.parametrize("check", ["filter", "dynamic"])
+@pytest.mark.parametrize("masked", [False, True])
+def test_depth_only_checks_are_the_full_ones_bit_for_bit(check, masked):
+    # Fusion along the rays asks the checks for no mean points (the private points=False): the rest is the same.
+    import geomvs.consistency as consistency
+
+    args = _two_references()
+    mask = torch.rand(2, 24, 32, generator=torch.Generator().manual_seed(3)) < 0.7 if masked else None
+    if check == "filter":
+        full = filter_depth(*args, min_views=2, mask=mask)
+        lean = consistency._filter_depth(*args, min_views=2, pixel_threshold=1.0, depth_threshold=0.01,
+                                         sampling="bilinear", mask=mask, points=False)
+    else:
+        full = dynamic_consistency(*args, min_views=2, mask=mask)
+        lean = consistency._dynamic(*args, min_views=2, sampling="bilinear", mask=mask, points=False)
+    assert lean.points is None and full.mask.any() and not full.mask.all()
+    for name in ("mask", "depth", "num_consistent"):
+        assert torch.equal(getattr(lean, name), getattr(full, name)), name
 
 
 def test_mask_gradcheck():
