@@ -7,7 +7,10 @@ stages of a 512x640 image), against:
 - ``im2col``: ``F.unfold`` + one GEMM, the same convolution done the way a columns-based DCN has to;
 - ``grid_sample``: the naive-but-vectorised DCN, one ``F.grid_sample`` over all taps per chunk, times
   the mask, then the GEMM (written here, as the alternative to beat);
-- ``ours, 1 chunk``: ``modulated_deform_conv2d`` with every output row in one chunk (no memory bound).
+- ``ours, 1 chunk``: ``modulated_deform_conv2d`` with every output row in one chunk (no memory bound);
+- ``ours, channels last`` / ``conv2d, channels last``: both on channels-last tensors, as TransMVSNet's feature
+  net runs without a graph (the offsets and masks sliced out of one channels-last offset-conv output, as
+  ``DeformConv2d`` hands them over).
 
 It also times (median of 5 runs) the 45 DCN calls of a V = 5, 512x640 TransMVSNet forward (3 per stage
 per view, the last of each stage with 32 / 16 / 8 output channels), to compare with the official
@@ -47,7 +50,8 @@ CHANNELS = 32
 TAPS = 9
 OFFICIAL_45_CALLS_S = 33.0  # torchvision deform_conv2d, CPU, 2 threads, as measured for the brief
 RESULTS = Path(__file__).resolve().parent / "results" / "deform_conv.json"
-METHODS = ["ours", "ours, 1 chunk", "grid_sample", "im2col", "conv2d"]
+METHODS = ["ours", "ours, 1 chunk", "grid_sample", "im2col", "conv2d", "ours, channels last", "conv2d, channels last"]
+CHANNELS_LAST = ", channels last"
 
 
 def grid_sample_deform_conv2d(input, offset, mask, weight, bias, chunk_rows):
@@ -87,6 +91,11 @@ def make_inputs(height, width, out_ch=CHANNELS, seed=0):
 
 def make_call(method, inputs):
     x, offset, mask, weight, bias = inputs
+    if method.endswith(CHANNELS_LAST):
+        x = x.contiguous(memory_format=torch.channels_last)
+        packed = torch.cat([offset, mask], 1).contiguous(memory_format=torch.channels_last)
+        offset, mask = packed[:, : 2 * TAPS], packed[:, 2 * TAPS :]
+        method = method.removesuffix(CHANNELS_LAST)
     height = x.shape[-2]
     default_rows = max(1, (64 << 20) // (CHANNELS * TAPS * x.shape[-1] * x.element_size()))
     if method == "ours":
@@ -278,7 +287,7 @@ def main():
     if not args.quick:
         with torch.no_grad():
             totals = {method: measure_repeats(stage_calls(method), args.threads, args.repeats)
-                      for method in ("ours", "conv2d")}
+                      for method in ("ours", "conv2d", "ours" + CHANNELS_LAST, "conv2d" + CHANNELS_LAST)}
         record["transmvsnet_45_calls_v5_512x640"] = {
             "official_torchvision_quoted_s": OFFICIAL_45_CALLS_S,
             **{method: value for method, value in totals.items()},
@@ -295,12 +304,12 @@ def print_table(record):
     print(f"DCN 3x3, C = O = {CHANNELS}, B = 1, {record['threads']} threads, torch {record['machine']['torch']}, "
           f"{record['machine']['cpu']}")
     print(f"ours vs grid_sample max |diff|: {record['ours_vs_grid_sample_max_abs_diff']:.2e}\n")
-    print(f"{'forward':<16}{'size':>10}{'median ms':>12}{'IQR ms':>10}{'x conv2d':>10}{'peak MB':>10}{'foreign':>9}")
+    print(f"{'forward':<22}{'size':>10}{'median ms':>12}{'IQR ms':>10}{'x conv2d':>10}{'peak MB':>10}{'foreign':>9}")
     floor = {tuple(r["size"]): r["median_s"] for r in record["forward"] if r["method"] == "conv2d"}
     for row in record["forward"]:
         size = tuple(row["size"])
         peak = f"{row['peak_rss_delta_mb']:.0f}" if "peak_rss_delta_mb" in row else "-"
-        print(f"{row['method']:<16}{size[0]:>5}x{size[1]:<4}{row['median_s'] * 1e3:>12.1f}"
+        print(f"{row['method']:<22}{size[0]:>5}x{size[1]:<4}{row['median_s'] * 1e3:>12.1f}"
               f"{row['iqr_s'] * 1e3:>10.1f}{row['median_s'] / floor[size]:>10.2f}{peak:>10}"
               f"{row['foreign_cpu_share']:>9.2f}")
     print(f"\n{'fwd + bwd':<16}{'size':>10}{'median ms':>12}{'IQR ms':>10}{'foreign':>9}")
@@ -314,6 +323,10 @@ def print_table(record):
         print(f"\n45 DCN calls of a V=5 512x640 forward (median of {ours['repeats']}): ours {ours['median_s']:.2f} s "
               f"(min {ours['min_s']:.2f}), the same 45 F.conv2d {conv['median_s']:.2f} s; official torchvision "
               f"~{total['official_torchvision_quoted_s']:.0f} s (quoted) -> x{total['speedup_vs_official']:.1f}")
+        last, last_conv = total["ours" + CHANNELS_LAST], total["conv2d" + CHANNELS_LAST]
+        print(f"channels last: ours {last['median_s']:.2f} s, conv2d {last_conv['median_s']:.2f} s "
+              f"({last['median_s'] / last_conv['median_s']:.1f}x; {last['median_s'] / conv['median_s']:.1f}x the "
+              f"planar conv2d)")
     print("foreign: share of the CPUs other processes used during the kept measurement")
 
 
