@@ -1,8 +1,9 @@
 """3D regularisation of the cost volume: CasMVSNet's U-Net ``CostRegNet`` and the per-pixel view-weight net.
 
 Parameter names follow the official TransMVSNet release so its checkpoints load with ``strict=True``. The
-convolutions are computed over slabs of the volume where PyTorch's CPU kernels would unfold it whole (see
-:mod:`geomvs_models.slab_conv`): the same output, a fraction of the memory.
+convolutions run through :mod:`geomvs_models.slab_conv`: on CPU in float32 on oneDNN (PyTorch would unfold one
+volume on its 10-30x slower kernel), and over slabs of the volume where a kernel would reorder or unfold it
+whole: the same output, a fraction of the memory.
 """
 
 from __future__ import annotations

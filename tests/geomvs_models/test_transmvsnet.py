@@ -44,9 +44,12 @@ def test_state_dict_matches_official_keys_and_shapes():
     assert params == 1_148_924
 
 
-# The largest differences measured on 1 and 2 threads with torch 2.13.0 and 2.14.1 (CPU) were 2.8e-5,
-# 6.2e-5 and 1.2e-4 in probability; the bounds leave less than a factor 2 above them.
-PROB_BOUNDS = {1: 5e-5, 2: 1e-4, 3: 2e-4}
+# The largest differences measured on 1 and 2 threads with torch 2.13.0 and 2.14.1 (CPU, oneDNN's 3D
+# convolutions, which the official code does not run) are 4.6e-5, 6.2e-5 and 9.0e-5 in probability: float32
+# noise, as the official model's own float32 outputs are 4.4e-5, 5.9e-5 and 1.7e-4 from its float64 ones
+# (the reference's meta.json). The bounds: twice that noise at stage 1 (another CPU's kernels sum in another
+# order), less than a factor 2 above the measured differences at stages 2 and 3.
+PROB_BOUNDS = {1: 9e-5, 2: 1e-4, 3: 2e-4}
 
 
 @pytest.mark.parametrize("stage", [1, 2, 3])
