@@ -131,9 +131,10 @@ def test_other_types_and_a_disabled_onednn_keep_pytorchs_kernel(conv_calls, oned
     volume, weight = volume.float(), weight.float()
     with torch.backends.mkldnn.flags(enabled=False):
         assert torch.equal(conv3d_slabs(volume, weight, padding=1), F.conv3d(volume, weight, padding=1))
-    assert not onednn_calls and len(conv_calls("conv3d")) == 0  # (counting starts here)
-    conv3d_slabs(volume, weight, padding=1, onednn=False)
     assert not onednn_calls
+    plain = conv_calls("conv3d")
+    conv3d_slabs(volume, weight, padding=1, onednn=False)
+    assert not onednn_calls and len(plain) == 1
     # a 1x1x1 convolution (the view-weight net's) is one GEMM on PyTorch's kernel: faster than on oneDNN
     volume, weight = torch.randn(1, 1, 8, 32, 40, generator=gen), torch.randn(16, 1, 1, 1, 1, generator=gen)
     assert slab_conv._backend(volume, weight, None, (1,) * 3, (0,) * 3, False, (0, 0, 0)) == "unfolds"
