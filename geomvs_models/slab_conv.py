@@ -71,12 +71,12 @@ def conv3d_slabs(
     ``F.conv3d`` itself.
     Each slab reads its input and the halo, zero-padded at the volume's border as the convolution pads.
 
-    With ``onednn`` (the default) a float32 CPU convolution that PyTorch would unfold runs on oneDNN instead
-    (but a 1x1x1 one, which it computes as a single GEMM),
-    where PyTorch has it (``torch.backends.mkldnn``, enabled): PyTorch's choice reads batch x channels x depth x
-    height, so one volume of few channels unfolds, and here that is 10-30x slower (CostRegNet's 8 -> 8 conv at
-    8 x 256 x 320: 800 ms unfolded, 58 ms on oneDNN; 2 threads). The values are then oneDNN's, which differ from
-    the unfolding kernel's in the last bits (another summation order); ``onednn=False`` keeps PyTorch's kernel.
+    With ``onednn`` (the default) a float32 CPU convolution that PyTorch would unfold runs on oneDNN instead,
+    where PyTorch has it (``torch.backends.mkldnn``, enabled), but for a 1x1x1 one, which PyTorch's kernel
+    computes as a single GEMM. PyTorch's choice reads batch x channels x depth x height, so one volume of few
+    channels unfolds, and here that is 10-30x slower (CostRegNet's 8 -> 8 conv at 8 x 256 x 320: 800 ms unfolded,
+    58 ms on oneDNN; 2 threads). The values are then oneDNN's, which differ from the unfolding kernel's in the
+    last bits (another summation order); ``onednn=False`` keeps PyTorch's kernel.
 
     Args:
         volume: shape `(B, C_in, D, H, W)`.
